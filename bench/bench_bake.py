@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout
 
-from priorbake.bake import bake  # noqa: E402
+from priorbake.bake.pipeline import bake  # noqa: E402
 from priorbake.models.registry import load_model  # noqa: E402
 from priorbake.scene import load_scene  # noqa: E402
 from tests.onnx_builders import conv_standin, da2_model  # noqa: E402
@@ -51,7 +51,7 @@ def peak_child(views: int, tmp: Path) -> dict:
 import json, sys
 sys.path.insert(0, {str(ROOT)!r})
 from pathlib import Path
-from priorbake.bake import bake
+from priorbake.bake.pipeline import bake
 from priorbake.models.registry import load_model
 from priorbake.scene import load_scene
 tmp = Path({str(tmp)!r})

@@ -31,14 +31,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from priorbake.cache.writer import CacheWriter  # noqa: E402
-from priorbake.consistency import (  # noqa: E402
+from priorbake.derive.consistency import (  # noqa: E402
     _relative_homography,
     _remap_coords,
     _Workspace,
     compute_consistency,
     consistency_confidence,
 )
-from priorbake.geometry import look_at, view_neighbours  # noqa: E402
+from priorbake.geometry.cameras import look_at, view_neighbours  # noqa: E402
 from priorbake.scene.types import Scene, View  # noqa: E402
 
 

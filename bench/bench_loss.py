@@ -85,7 +85,7 @@ def bench_numpy(arrays, repeats):
 def bench_torch(arrays, repeats, device):
     import torch
 
-    import priorbake.train.torch as tt
+    import priorbake.train.torch_losses as tt
 
     n_gs, n_d, d_gs, n_p, d_p, conf = (torch.from_numpy(a).to(device) for a in arrays)
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)

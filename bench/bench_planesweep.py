@@ -24,8 +24,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from priorbake.geometry import scale_intrinsics  # noqa: E402
-from priorbake.models.planesweep import PlaneSweepModel, _grey, plane_homographies  # noqa: E402
+from priorbake.geometry.resample import scale_intrinsics  # noqa: E402
+from priorbake.models.planesweep.model import PlaneSweepModel, _grey, plane_homographies  # noqa: E402
 from priorbake.scene.colmap import load_colmap  # noqa: E402
 from priorbake.scene.images import load_image  # noqa: E402
 from priorbake.scene.synthetic import generate_scene  # noqa: E402

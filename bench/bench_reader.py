@@ -33,8 +33,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
 import priorbake  # noqa: E402
-from priorbake import geometry  # noqa: E402
 from priorbake.cache.writer import CacheWriter  # noqa: E402
+from priorbake.geometry.normals import normals_from_depth
 from priorbake.scene.types import Scene, View  # noqa: E402
 
 W, H = 1600, 1200
@@ -53,7 +53,7 @@ def maps(i: int, K: np.ndarray):
     inside = (np.hypot(xx - W / 2, yy - H / 2) < 0.45 * W)
     depth = np.where(inside, depth * (1 + 2e-4 * rng.standard_normal((H, W))), np.nan).astype(np.float32)
     conf = np.where(inside, 1 / (1 + np.exp(-np.sin(xx / 90 + phase) - np.cos(yy / 120))), 0).astype(np.float32)
-    normal = geometry.normals_from_depth(depth, K)
+    normal = normals_from_depth(depth, K)
     return depth, conf, normal
 
 

@@ -4,7 +4,7 @@
    (``input_images`` [S,3,518,518] -> depth, depth_conf, pose_enc and the
    export's other outputs; real 3x3 convolutions over every frame, so that the
    model dominates as VGGT does) bakes a COLMAP scene with ``--max-frames``
-   windows through ``priorbake.bake.bake`` (the code ``priorbake run``
+   windows through ``priorbake.bake.pipeline.bake`` (the code ``priorbake run``
    calls): decode, pad, model, un-pad, sparse alignment, normals, confidence,
    zarr writes. Wall time of the whole bake is compared with the seconds
    inside session.run of the same bake. Target: <= 1.10.
@@ -30,8 +30,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout
 
-from priorbake.bake import bake  # noqa: E402
-from priorbake.models.vggt import VGGTModel  # noqa: E402
+from priorbake.bake.pipeline import bake  # noqa: E402
+from priorbake.models.vggt.model import VGGTModel  # noqa: E402
 from priorbake.scene import load_scene  # noqa: E402
 from tests.scenes import write_colmap_scene  # noqa: E402
 from tests.vggt_builders import vggt_model  # noqa: E402
@@ -57,10 +57,10 @@ _CHILD = """
 import json, sys
 sys.path.insert(0, {root!r})
 from pathlib import Path
-from priorbake.bake import bake
-from priorbake.models.vggt import VGGTModel
+from priorbake.bake.pipeline import bake
+from priorbake.models.vggt.model import VGGTModel
 from priorbake.scene import load_scene
-import priorbake.cache.writer, priorbake.align, zarr  # everything imported before the baseline
+import priorbake.cache.writer, priorbake.bake.align, zarr  # everything imported before the baseline
 
 def rss_kib(key):
     return int([line for line in open("/proc/self/status") if line.startswith(key)][0].split()[1])

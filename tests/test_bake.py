@@ -8,7 +8,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 import priorbake
-from priorbake.bake import bake
+from priorbake.bake.pipeline import bake
 from priorbake.models.registry import load_model
 from priorbake.scene import load_scene
 from tests.onnx_builders import IMAGENET_MEAN, IMAGENET_STD, da2_model

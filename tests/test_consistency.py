@@ -9,7 +9,7 @@ import pytest
 
 import priorbake
 from priorbake.cache.writer import CacheWriter
-from priorbake.consistency import (
+from priorbake.derive.consistency import (
     _LRU,
     compute_consistency,
     consistency_confidence,
@@ -20,8 +20,8 @@ from priorbake.consistency import (
     warp_depth,
 )
 from priorbake.errors import InputError, ShapeError
-from priorbake.geometry import look_at as geometry_look_at
-from priorbake.geometry import view_neighbours
+from priorbake.geometry.cameras import look_at as geometry_look_at
+from priorbake.geometry.cameras import view_neighbours
 from priorbake.scene.types import Scene, View
 
 W, H, F = 64, 48, 60.0

@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from priorbake.bake import prior_attrs
+from priorbake.bake.pipeline import prior_attrs
 from priorbake.cache.writer import CacheWriter
 from priorbake.errors import InputError
-from priorbake.evaluate import (
+from priorbake.evaluate.evaluation import (
     TABLE_COLUMNS,
     ause,
     depth_metrics,
@@ -25,7 +25,7 @@ from priorbake.evaluate import (
     read_ground_truth,
     sparsification,
 )
-from priorbake.models.planesweep import PlaneSweepModel
+from priorbake.models.planesweep.model import PlaneSweepModel
 from priorbake.scene import load_scene
 from priorbake.scene.synthetic import generate_scene
 

@@ -13,8 +13,8 @@ import pytest
 import priorbake
 from priorbake.cache.writer import CacheWriter
 from priorbake.errors import InputError
+from priorbake.export.formats import TORCH_MISSING, export_cache, opengl_from_cam_from_world
 from priorbake.scene.types import Scene, View
-from priorbake.train.export import TORCH_MISSING, export_cache, opengl_from_cam_from_world
 
 W, H = 24, 16
 K = np.array([[30.0, 0.0, 12.0], [0.0, 31.0, 8.5], [0.0, 0.0, 1.0]])

@@ -5,8 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from priorbake import geometry as g
 from priorbake.errors import InputError, ShapeError
+from priorbake.geometry.cameras import backproject, pixel_rays, project
+from priorbake.geometry.confidence import normalize_confidence
+from priorbake.geometry.fitting import fit_scale_shift, robust_fit_scale_shift, umeyama_sim3
+from priorbake.geometry.normals import normals_from_depth, orient_normals
+from priorbake.geometry.resample import (
+    resize_depth_edge_aware,
+    resize_map,
+    resize_normals,
+    sample_bilinear,
+    scale_intrinsics,
+)
 
 K = np.array([[80.0, 0.0, 31.0], [0.0, 90.0, 23.5], [0.0, 0.0, 1.0]])
 SIZE = (64, 48)  # (w, h)
@@ -29,12 +39,12 @@ def _rotation(axis, angle):
 
 def _plane_depth(normal, offset, K=K, size=SIZE):
     """z-depth of the plane n . X = offset seen through K."""
-    rays = g.pixel_rays(K, size)
+    rays = pixel_rays(K, size)
     return offset / (rays @ normal)
 
 
 def test_pixel_rays_hit_pixel_centres():
-    rays = g.pixel_rays(K, SIZE)
+    rays = pixel_rays(K, SIZE)
     assert rays.shape == (48, 64, 3) and rays.dtype == np.float64
     np.testing.assert_allclose(rays[..., 2], 1.0)
     # Pixel (col 0, row 0) has its centre at (0.5, 0.5).
@@ -48,16 +58,16 @@ def test_backproject_project_round_trip():
     R = _rotation([0.2, 1.0, -0.3], 0.4)
     t = np.array([0.3, -0.1, 2.0])
     cam_from_world = np.concatenate([R, t[:, None]], axis=1)
-    points_cam = g.backproject(depth, K).reshape(-1, 3)
+    points_cam = backproject(depth, K).reshape(-1, 3)
     points_world = (points_cam - t) @ R  # R^T (X - t)
-    xy, z = g.project(points_world, K, cam_from_world)
+    xy, z = project(points_world, K, cam_from_world)
     u, v = np.meshgrid(np.arange(64) + 0.5, np.arange(48) + 0.5)
     np.testing.assert_allclose(xy, np.stack([u.ravel(), v.ravel()], axis=1), atol=1e-9)
     np.testing.assert_allclose(z, depth.ravel().astype(np.float64), rtol=1e-12)
 
 
 def test_project_behind_camera_is_nan():
-    xy, z = g.project(np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 2.0]]), K, np.eye(3, 4))
+    xy, z = project(np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 2.0]]), K, np.eye(3, 4))
     assert np.isnan(xy[0]).all() and z[0] == -1.0
     np.testing.assert_allclose(xy[1], [31.0, 23.5])
 
@@ -67,7 +77,7 @@ def test_normals_from_depth_tilted_plane_is_exact():
     normal /= np.linalg.norm(normal)  # faces the camera: n . (0, 0, 1) < 0
     depth = _plane_depth(normal, -3.0)
     assert (depth > 0).all()
-    n = g.normals_from_depth(depth, K)
+    n = normals_from_depth(depth, K)
     assert n.shape == (48, 64, 3) and n.dtype == np.float32
     np.testing.assert_allclose(n[1:-1, 1:-1], np.broadcast_to(normal, (46, 62, 3)), atol=1e-6)
     assert np.isnan(n[0]).all() and np.isnan(n[-1]).all()
@@ -77,13 +87,13 @@ def test_normals_from_depth_tilted_plane_is_exact():
 def test_normals_from_depth_faces_camera_and_nan_neighbours():
     depth = np.full((10, 12), 2.0, dtype=np.float32)
     depth[5, 6] = np.nan
-    n = g.normals_from_depth(depth, K)
+    n = normals_from_depth(depth, K)
     np.testing.assert_allclose(n[2, 2], [0, 0, -1], atol=1e-7)
     # The NaN pixel and its four neighbours are NaN, the diagonal ones are not.
     for i, j in [(5, 6), (4, 6), (6, 6), (5, 5), (5, 7)]:
         assert np.isnan(n[i, j]).all(), (i, j)
     assert np.isfinite(n[4, 5]).all()
-    rays = g.pixel_rays(K, (12, 10))
+    rays = pixel_rays(K, (12, 10))
     facing = np.einsum("hwc,hwc->hw", n, rays)
     assert (facing[np.isfinite(facing)] < 0).all()
 
@@ -93,7 +103,7 @@ def test_orient_normals_flips_away_facing():
     normal[..., 2] = 1.0  # points away from the camera everywhere
     normal[0, 0] = [0, 0, -1]
     normal[1, 1] = np.nan
-    out = g.orient_normals(normal, K)
+    out = orient_normals(normal, K)
     assert out.dtype == np.float32
     np.testing.assert_array_equal(out[2, 2], [0, 0, -1])
     np.testing.assert_array_equal(out[0, 0], [0, 0, -1])
@@ -103,7 +113,7 @@ def test_orient_normals_flips_away_facing():
 def test_resize_map_linear_does_not_bleed_nan():
     x = np.full((8, 8), 3.0, dtype=np.float32)
     x[:, :4] = np.nan
-    out = g.resize_map(x, (16, 16), "linear")
+    out = resize_map(x, (16, 16), "linear")
     assert out.shape == (16, 16) and out.dtype == np.float32
     finite = np.isfinite(out)
     np.testing.assert_array_equal(out[finite], 3.0)  # no NaN-polluted or zero-pulled values
@@ -112,35 +122,35 @@ def test_resize_map_linear_does_not_bleed_nan():
 
 def test_resize_map_linear_weights_only_valid_pixels():
     x = np.array([[1.0, 2.0], [np.nan, 4.0]])
-    out = g.resize_map(x, (1, 1), "area")
+    out = resize_map(x, (1, 1), "area")
     np.testing.assert_allclose(out, [[(1 + 2 + 4) / 3]])
     assert out.dtype == np.float64
 
 
 def test_resize_map_nearest_and_channels():
     x = np.arange(16, dtype=np.int32).reshape(4, 4)
-    np.testing.assert_array_equal(g.resize_map(x, (2, 2), "nearest"), [[5, 7], [13, 15]])
-    np.testing.assert_array_equal(g.resize_map(x, (8, 8), "nearest")[::2, ::2], x)
+    np.testing.assert_array_equal(resize_map(x, (2, 2), "nearest"), [[5, 7], [13, 15]])
+    np.testing.assert_array_equal(resize_map(x, (8, 8), "nearest")[::2, ::2], x)
     rgb = np.ones((6, 6, 1), dtype=np.float16)
-    out = g.resize_map(rgb, (3, 3), "cubic")
+    out = resize_map(rgb, (3, 3), "cubic")
     assert out.shape == (3, 3, 1) and out.dtype == np.float32
     with pytest.raises(InputError, match="interpolation"):
-        g.resize_map(rgb, (3, 3), "lanczos")
+        resize_map(rgb, (3, 3), "lanczos")
 
 
 def test_resize_depth_edge_aware_keeps_edges_sharp():
     depth = np.ones((20, 20), dtype=np.float32)
     depth[:, 10:] = 5.0
     depth[0, 0] = np.nan
-    up = g.resize_depth_edge_aware(depth, (37, 41))
+    up = resize_depth_edge_aware(depth, (37, 41))
     assert up.shape == (41, 37) and up.dtype == np.float32
     finite = up[np.isfinite(up)]
     assert set(np.unique(finite)) == {1.0, 5.0}  # never a blend of the two sides
-    down = g.resize_depth_edge_aware(depth, (7, 5))
+    down = resize_depth_edge_aware(depth, (7, 5))
     assert set(np.unique(down[np.isfinite(down)])) <= {1.0, 5.0}
     # Smooth areas are interpolated: a ramp stays a ramp.
     ramp = np.tile(np.linspace(2.0, 2.1, 16, dtype=np.float32), (16, 1))
-    ramp_up = g.resize_depth_edge_aware(ramp, (32, 32))
+    ramp_up = resize_depth_edge_aware(ramp, (32, 32))
     assert len(np.unique(ramp_up)) > 16
 
 
@@ -148,30 +158,30 @@ def test_resize_normals_renormalises():
     n = np.zeros((4, 4, 3), dtype=np.float32)
     n[:, :2] = [0, 0, -1]
     n[:, 2:] = [0, -1, 0]
-    out = g.resize_normals(n, (8, 8))
+    out = resize_normals(n, (8, 8))
     np.testing.assert_allclose(np.linalg.norm(out, axis=-1), 1.0, atol=1e-6)
     np.testing.assert_allclose(out[0, 0], [0, 0, -1], atol=1e-6)
 
 
 def test_scale_intrinsics_maps_pixel_centres():
-    K2 = g.scale_intrinsics(K, (64, 48), (32, 24))
+    K2 = scale_intrinsics(K, (64, 48), (32, 24))
     np.testing.assert_allclose(K2, [[40.0, 0, 15.5], [0, 45.0, 11.75], [0, 0, 1]])
     # New pixel (0, 0) covers old pixels [0, 2) x [0, 2): its centre (0.5, 0.5) is the old point (1, 1).
     old_ray = np.linalg.inv(K) @ [1.0, 1.0, 1.0]
-    np.testing.assert_allclose(g.pixel_rays(K2, (32, 24))[0, 0], old_ray, atol=1e-12)
+    np.testing.assert_allclose(pixel_rays(K2, (32, 24))[0, 0], old_ray, atol=1e-12)
 
 
 def test_fit_scale_shift_exact_and_weighted():
     x = np.array([0.0, 1.0, 2.0, 3.0, np.nan])
     y = 2.5 * x - 1.0
-    s, t = g.fit_scale_shift(x, y)
+    s, t = fit_scale_shift(x, y)
     assert s == pytest.approx(2.5) and t == pytest.approx(-1.0)
     y_bad = y.copy()
     y_bad[3] = 100.0
-    s, t = g.fit_scale_shift(x, y_bad, weights=np.array([1.0, 1.0, 1.0, 0.0, 1.0]))
+    s, t = fit_scale_shift(x, y_bad, weights=np.array([1.0, 1.0, 1.0, 0.0, 1.0]))
     assert s == pytest.approx(2.5) and t == pytest.approx(-1.0)
     with pytest.raises(InputError, match="need at least 2 finite points, got 1"):
-        g.fit_scale_shift(np.array([1.0, np.nan]), np.array([1.0, 2.0]))
+        fit_scale_shift(np.array([1.0, np.nan]), np.array([1.0, 2.0]))
 
 
 def test_robust_fit_scale_shift_with_30_percent_outliers():
@@ -180,28 +190,28 @@ def test_robust_fit_scale_shift_with_30_percent_outliers():
     y = 1.7 * x + 0.3 + rng.normal(0, 1e-3, size=500)
     out = rng.choice(500, size=150, replace=False)
     y[out] = rng.uniform(-20, 20, size=150)
-    s, t, rmse, inliers = g.robust_fit_scale_shift(x, y)
+    s, t, rmse, inliers = robust_fit_scale_shift(x, y)
     assert s == pytest.approx(1.7, abs=2e-3) and t == pytest.approx(0.3, abs=5e-3)
     assert rmse < 3e-3
     assert inliers.dtype == np.bool_ and inliers.shape == (500,)
     truth = np.ones(500, dtype=bool)
     truth[out] = False
     assert (inliers & ~truth).sum() <= 3 and (truth & ~inliers).sum() <= 5
-    again = g.robust_fit_scale_shift(x, y)
+    again = robust_fit_scale_shift(x, y)
     assert again[:3] == (s, t, rmse)  # deterministic seed
     with pytest.raises(InputError, match="need at least 2 finite points"):
-        g.robust_fit_scale_shift(np.array([1.0]), np.array([1.0]))
+        robust_fit_scale_shift(np.array([1.0]), np.array([1.0]))
 
 
 def test_normalize_confidence_with_mask():
     conf = np.array([[1.0, 2.0, 3.0], [5.0, np.nan, 100.0]])
     mask = np.array([[True, True, True], [True, True, False]])
-    out = g.normalize_confidence(conf, mask)
+    out = normalize_confidence(conf, mask)
     assert out.dtype == np.float32
     np.testing.assert_allclose(out, [[0.0, 0.25, 0.5], [1.0, 0.0, 0.0]])
-    np.testing.assert_allclose(g.normalize_confidence(np.full((2, 2), 4.0)), np.ones((2, 2)))
+    np.testing.assert_allclose(normalize_confidence(np.full((2, 2), 4.0)), np.ones((2, 2)))
     with pytest.raises(ShapeError, match=r"mask: expected shape \(2, 3\), got \(3, 2\)"):
-        g.normalize_confidence(conf, mask.T)
+        normalize_confidence(conf, mask.T)
 
 
 def test_umeyama_recovers_similarity():
@@ -209,7 +219,7 @@ def test_umeyama_recovers_similarity():
     src = rng.normal(size=(20, 3))
     R = _rotation([1.0, -2.0, 0.5], 2.1)
     dst = 3.2 * src @ R.T + np.array([1.0, -4.0, 0.25])
-    scale, R_fit, t_fit = g.umeyama_sim3(src, dst)
+    scale, R_fit, t_fit = umeyama_sim3(src, dst)
     assert scale == pytest.approx(3.2, rel=1e-12)
     np.testing.assert_allclose(R_fit, R, atol=1e-12)
     np.testing.assert_allclose(t_fit, [1.0, -4.0, 0.25], atol=1e-12)
@@ -219,41 +229,41 @@ def test_umeyama_recovers_similarity():
 def test_umeyama_degenerate_inputs():
     line = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
     with pytest.raises(InputError, match="collinear"):
-        g.umeyama_sim3(line, line * 2)
+        umeyama_sim3(line, line * 2)
     with pytest.raises(InputError, match="need at least 3 corresponding points, got 2"):
-        g.umeyama_sim3(np.eye(3)[:2], np.eye(3)[:2])
+        umeyama_sim3(np.eye(3)[:2], np.eye(3)[:2])
     with pytest.raises(ShapeError, match=r"dst: expected shape \(4, 3\), got \(3, 3\)"):
-        g.umeyama_sim3(np.ones((4, 3)), np.ones((3, 3)))
+        umeyama_sim3(np.ones((4, 3)), np.ones((3, 3)))
 
 
 def test_sample_bilinear_matches_hand_values():
     img = np.array([[0.0, 1.0, 2.0], [10.0, 11.0, 12.0]])
     xy = np.array([[0.5, 0.5], [1.0, 0.5], [1.5, 1.0], [0.1, 0.2], [3.5, 1.0], [2.0, np.nan]])
-    out = g.sample_bilinear(img, xy)
+    out = sample_bilinear(img, xy)
     np.testing.assert_allclose(out[:4], [0.0, 0.5, 6.0, 0.0])
     assert np.isnan(out[4]) and np.isnan(out[5])
     nan_img = img.copy()
     nan_img[0, 0] = np.nan
     # A NaN tap with zero weight does not matter; with weight it does.
-    assert g.sample_bilinear(nan_img, np.array([[1.5, 0.5]]))[0] == 1.0
-    assert np.isnan(g.sample_bilinear(nan_img, np.array([[1.0, 0.5]]))[0])
+    assert sample_bilinear(nan_img, np.array([[1.5, 0.5]]))[0] == 1.0
+    assert np.isnan(sample_bilinear(nan_img, np.array([[1.0, 0.5]]))[0])
     rgb = np.stack([img, 2 * img], axis=-1)
     np.testing.assert_allclose(
-        g.sample_bilinear(rgb, xy[:3]), np.stack([out[:3], 2 * out[:3]], axis=1)
+        sample_bilinear(rgb, xy[:3]), np.stack([out[:3], 2 * out[:3]], axis=1)
     )
 
 
 def test_shape_checks_name_the_argument():
     with pytest.raises(ShapeError, match=r"K: expected shape \(3, 3\), got \(3, 4\)"):
-        g.pixel_rays(np.eye(3, 4), (4, 4))
+        pixel_rays(np.eye(3, 4), (4, 4))
     with pytest.raises(ShapeError, match=r"depth: expected shape \(\?, \?\), got \(2, 2, 1\)"):
-        g.backproject(np.ones((2, 2, 1)), K)
+        backproject(np.ones((2, 2, 1)), K)
     with pytest.raises(ShapeError, match="depth: expected a floating dtype, got int64"):
-        g.normals_from_depth(np.ones((4, 4), dtype=np.int64), K)
+        normals_from_depth(np.ones((4, 4), dtype=np.int64), K)
 
 
 def test_look_at_points_the_optical_axis_and_keeps_up_up():
-    from priorbake.geometry import look_at, project
+    from priorbake.geometry.cameras import look_at, project
 
     cam = look_at((3.0, 0.0, 1.0), (0.0, 0.0, 1.0))
     R = cam[:, :3]
@@ -269,7 +279,7 @@ def test_look_at_points_the_optical_axis_and_keeps_up_up():
 
 
 def test_relative_pose_maps_one_camera_frame_to_another():
-    from priorbake.geometry import look_at, relative_pose
+    from priorbake.geometry.cameras import look_at, relative_pose
 
     a, b = look_at((3.0, 1.0, 2.0), (0, 0, 0)), look_at((-1.0, 4.0, 1.0), (0.2, 0, 0))
     R, t = relative_pose(a, b)

@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def _run(args, cwd):
     return subprocess.Popen(
-        [sys.executable, "-m", "priorbake.cli", *args], cwd=cwd, stdout=subprocess.PIPE,
+        [sys.executable, "-m", "priorbake", *args], cwd=cwd, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
     )
 

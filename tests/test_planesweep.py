@@ -9,16 +9,16 @@ import numpy as np
 import pytest
 
 from priorbake.errors import InputError
-from priorbake.evaluate import depth_metrics, normal_angular_error, random_ause, sparsification
-from priorbake.geometry import normalize_confidence, normals_from_depth, project
-from priorbake.models.planesweep import (
-    PlaneSweepModel,
-    depth_range_from_cameras,
-    depth_range_from_points,
-    neighbour_groups,
-    plane_homographies,
+from priorbake.evaluate.evaluation import (
+    depth_metrics,
+    normal_angular_error,
+    random_ause,
+    sparsification,
 )
-from priorbake.models.sweep_cost import (
+from priorbake.geometry.cameras import project
+from priorbake.geometry.confidence import normalize_confidence
+from priorbake.geometry.normals import normals_from_depth
+from priorbake.models.planesweep.cost import (
     _band_winner,
     _coarse_size,
     _coarse_window,
@@ -26,6 +26,13 @@ from priorbake.models.sweep_cost import (
     _plane_maps,
     _sweep_volume,
     _winner,
+)
+from priorbake.models.planesweep.model import (
+    PlaneSweepModel,
+    depth_range_from_cameras,
+    depth_range_from_points,
+    neighbour_groups,
+    plane_homographies,
 )
 from priorbake.scene import load_image, load_scene
 from priorbake.scene.synthetic import generate_scene, ring_cameras
@@ -380,8 +387,8 @@ def test_image_size_mismatch_is_an_input_error(small):
 
 
 def test_bake_and_evaluate(small, tmp_path):
-    from priorbake.bake import bake
-    from priorbake.evaluate import evaluate_cache
+    from priorbake.bake.pipeline import bake
+    from priorbake.evaluate.evaluation import evaluate_cache
 
     scene = load_scene(str(small))
     summary = bake(scene, PlaneSweepModel(num_planes=48), tmp_path / "demo.zarr")

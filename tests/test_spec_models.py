@@ -10,10 +10,16 @@ import numpy as np
 import pytest
 
 from priorbake.errors import InputError
-from priorbake.geometry import pixel_rays
+from priorbake.geometry.cameras import pixel_rays
 from priorbake.models.base import Batch
 from priorbake.models.preprocess import InputPolicy, plan_input
-from priorbake.models.spec import SpecModel, builtin_specs, frame_to_opencv, load_spec, parse_spec
+from priorbake.models.spec.model import (
+    SpecModel,
+    builtin_specs,
+    frame_to_opencv,
+    load_spec,
+    parse_spec,
+)
 from priorbake.scene.images import LoadedImage
 from priorbake.scene.types import Scene, View
 from tests.onnx_builders import (

@@ -7,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from priorbake.geometry import backproject, normals_from_depth, pixel_rays, project, sample_bilinear
+from priorbake.geometry.cameras import backproject, pixel_rays, project
+from priorbake.geometry.normals import normals_from_depth
+from priorbake.geometry.resample import sample_bilinear
 from priorbake.scene import load_scene
 from priorbake.scene.synthetic import _intersect, generate_scene, render_view, ring_cameras
 

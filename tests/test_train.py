@@ -11,7 +11,7 @@ import pytest
 
 import priorbake.train as tr
 from priorbake.errors import InputError, ShapeError
-from priorbake.geometry import pixel_rays
+from priorbake.geometry.cameras import pixel_rays
 
 K = np.array([[50.0, 0.0, 16.0], [0.0, 55.0, 12.0], [0.0, 0.0, 1.0]])
 H, W = 24, 32

@@ -1,4 +1,4 @@
-"""priorbake.train.torch: agrees with the numpy library, differentiable, batched over views."""
+"""priorbake.train.torch_losses: agrees with the numpy library, differentiable, batched over views."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import pytest
 torch = pytest.importorskip("torch", reason="torch extra not installed")
 
 import priorbake.train as tn  # noqa: E402
-import priorbake.train.torch as tt  # noqa: E402
+import priorbake.train.torch_losses as tt  # noqa: E402
 from priorbake.errors import ShapeError  # noqa: E402
-from priorbake.geometry import pixel_rays  # noqa: E402
+from priorbake.geometry.cameras import pixel_rays  # noqa: E402
 
 V, H, W = 3, 20, 26
 K = np.array([[40.0, 0.0, 13.0], [0.0, 44.0, 10.5], [0.0, 0.0, 1.0]])

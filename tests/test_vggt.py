@@ -22,10 +22,10 @@ import cv2
 import numpy as np
 import pytest
 
-from priorbake.align import ViewFailed, check_prediction
+from priorbake.bake.align import ViewFailed, check_prediction
 from priorbake.errors import InputError, ShapeError
 from priorbake.models.base import Batch
-from priorbake.models.vggt import (
+from priorbake.models.vggt.model import (
     VGGTModel,
     crop_geometry,
     decode_pose_enc,

@@ -1,4 +1,4 @@
-"""VGGT end to end through priorbake.bake: alignment, windows, failed views.
+"""VGGT end to end through priorbake.bake.pipeline: alignment, windows, failed views.
 
 Scenes are real COLMAP folders (tests/scenes.py) loaded by priorbake's
 loader; models are real onnxruntime sessions on graphs with the VGGT export's
@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 
 import priorbake
-from priorbake.bake import bake
-from priorbake.models.vggt import VGGTModel, place_batch
+from priorbake.bake.pipeline import bake
+from priorbake.models.vggt.model import VGGTModel, place_batch
 from priorbake.scene import load_scene
 from priorbake.scene.images import load_image
 from tests.scenes import SceneInfo, write_colmap_scene
@@ -260,7 +260,7 @@ def test_context_views_report_how_much_windows_disagree(tmp_path):
 
 
 def test_context_check_measures_relative_difference():
-    from priorbake.bake import _ContextCheck
+    from priorbake.bake.pipeline import _ContextCheck
     from priorbake.models.base import Batch
 
     check = _ContextCheck([Batch(run=[0, 1], write=[0]), Batch(run=[1, 0], write=[1])])

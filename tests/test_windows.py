@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from priorbake.errors import InputError, ShapeError
-from priorbake.geometry import look_at
-from priorbake.models.windows import describe_plan, plan_windows
+from priorbake.geometry.cameras import look_at
+from priorbake.models.vggt.windows import describe_plan, plan_windows
 
 
 def ring(n: int, radius: float = 4.0, z: float = 1.5) -> np.ndarray:

@@ -248,27 +248,32 @@ class PriorView:
         Depth is resampled edge-aware (never blurred across depth edges),
         confidence bilinearly, normals bilinearly and re-normalised.
         """
-        from priorbake import geometry
+        from priorbake.geometry.resample import (
+            resize_depth_edge_aware,
+            resize_map,
+            resize_normals,
+            scale_intrinsics,
+        )
 
         if int(width) <= 0 or int(height) <= 0:
             raise InputError(f"resized: width and height must be positive, got {width}x{height}")
         size = (int(width), int(height))
 
         def depth_like(x):
-            return None if x is None else geometry.resize_depth_edge_aware(x, size).astype(np.float32)
+            return None if x is None else resize_depth_edge_aware(x, size).astype(np.float32)
 
         def smooth(x):
-            return None if x is None else geometry.resize_map(x, size, interpolation="linear").astype(np.float32)
+            return None if x is None else resize_map(x, size, interpolation="linear").astype(np.float32)
 
         return PriorView(
             index=self.index, name=self.name, size=size,
-            K=geometry.scale_intrinsics(self.K, self.size, size),
+            K=scale_intrinsics(self.K, self.size, size),
             cam_from_world=self.cam_from_world, alignment=self.alignment, done=self.done,
             maps={
                 "depth": depth_like(self.depth),
                 "depth_model": depth_like(self.depth_model),
                 "confidence": smooth(self.confidence),
                 "confidence_raw": smooth(self.confidence_raw),
-                "normal": None if self.normal is None else geometry.resize_normals(self.normal, size).astype(np.float32),
+                "normal": None if self.normal is None else resize_normals(self.normal, size).astype(np.float32),
             },
         )

@@ -4,7 +4,7 @@ A model plans its forward passes over a scene (:class:`Batch`), runs one pass
 on decoded images and returns, per view, maps already resampled to that view's
 own size (:class:`ViewPrediction`). Alignment to scene units, normals from
 depth, confidence normalisation and writing are the bake loop's job
-(``priorbake.bake``), so that every model gets them the same way.
+(``priorbake.bake.pipeline``), so that every model gets them the same way.
 """
 
 from __future__ import annotations

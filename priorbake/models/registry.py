@@ -56,15 +56,15 @@ def load_model(
         known = ", ".join(sorted(MODELS))
         raise InputError(f"--model: unknown model '{name}' (known: {known}); for another single-view model pass --spec FILE")
     if name == "planesweep" and spec is None:
-        from priorbake.models.planesweep import PlaneSweepModel
+        from priorbake.models.planesweep.model import PlaneSweepModel
 
         return PlaneSweepModel(**options)
     path = Path(weights) if weights else default_weights(name)
     if name == "vggt" and spec is None:
-        from priorbake.models.vggt import VGGTModel
+        from priorbake.models.vggt.model import VGGTModel
 
         return VGGTModel.load(path, device=device, **options)
-    from priorbake.models.spec import SpecModel
+    from priorbake.models.spec.model import SpecModel
 
     model = SpecModel.load(spec or name, path, device=device)
     if spec is not None:

@@ -32,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from priorbake.geometry import look_at
+from priorbake.geometry.cameras import look_at
 
 __all__ = [
     "SYNTHETIC_VERSION",

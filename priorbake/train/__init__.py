@@ -1,6 +1,6 @@
 """What Gaussian-splatting trainers call: confidence weights, depth alignment, L_geo, cameras.
 
-Numpy only; ``priorbake.train.torch`` has the differentiable torch versions
+Numpy only; ``priorbake.train.torch_losses`` has the differentiable torch versions
 (extra ``torch``). A PGSR-style training step::
 
     aligned, _, _ = align_depth(prior.depth, rendered_depth, prior.confidence > 0.5)

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from priorbake.errors import InputError, ShapeError
-from priorbake.geometry import scale_intrinsics
+from priorbake.geometry.resample import scale_intrinsics
 
 __all__ = ["focal2fov", "fov2focal", "pgsr_camera", "pgsr_cameras", "training_size"]
 

@@ -4,7 +4,7 @@
     W = C ** f(k),  f(k) = (k - start) / period
 
 Shapes: ``...`` any batch axes (views), H, W image rows and columns; normals
-(..., H, W, 3), depth and confidence (..., H, W). ``priorbake.train.torch``
+(..., H, W, 3), depth and confidence (..., H, W). ``priorbake.train.torch_losses``
 has the same functions for torch tensors; both share the checks below.
 """
 
@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from priorbake.errors import ShapeError
-from priorbake.geometry import normals_from_depth
+from priorbake.geometry.normals import normals_from_depth
 from priorbake.train.weights import confidence_exponent
 
 __all__ = ["align_depth", "geometric_loss", "image_edge_weight", "normals_from_depth"]

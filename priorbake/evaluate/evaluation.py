@@ -2,8 +2,8 @@
 
 :func:`evaluate_cache` compares one or more priors of a cache with the scene's
 ground truth and returns an :class:`EvalReport`; :func:`plot_sparsification`
-draws its confidence curves. The pure metrics live in :mod:`priorbake.metrics`
-and the ground-truth readers in :mod:`priorbake.ground_truth`; both are
+draws its confidence curves. The pure metrics live in :mod:`priorbake.evaluate.metrics`
+and the ground-truth readers in :mod:`priorbake.evaluate.ground_truth`; both are
 re-exported here, the import path the CLI and the tests use.
 """
 
@@ -17,13 +17,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from priorbake.align import apply_scale_shift
+from priorbake.bake.align import apply_scale_shift
 from priorbake.errors import InputError
-from priorbake.geometry import fit_scale_shift
-from priorbake.ground_truth import ground_truth_paths, read_ground_truth
+from priorbake.evaluate.ground_truth import ground_truth_paths, read_ground_truth
 
 # The private helpers are shared so that pooled and per-view numbers come from the same code.
-from priorbake.metrics import (
+from priorbake.evaluate.metrics import (
     _STEPS,
     CONFIDENT,
     _area,
@@ -36,6 +35,7 @@ from priorbake.metrics import (
     random_ause,
     sparsification,
 )
+from priorbake.geometry.fitting import fit_scale_shift
 
 __all__ = [
     "CONFIDENT",

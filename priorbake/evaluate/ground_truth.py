@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from priorbake.errors import InputError
-from priorbake.geometry import orient_normals
+from priorbake.geometry.normals import orient_normals
 
 __all__ = [
     "ground_truth_paths",

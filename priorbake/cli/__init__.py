@@ -100,7 +100,7 @@ class _RateColumn(TextColumn):
 def run(model_name, scene, data_root, cache_dir, weights, spec, device, scale, split, prior_name,
         max_frames, context, num_planes, neighbours, resolution, confidence_mode, undistort, force, dry_run):
     """Bake one model's priors for one scene into the cache."""
-    from priorbake.bake import bake
+    from priorbake.bake.pipeline import bake
     from priorbake.cache.layout import store_path
     from priorbake.models.registry import load_model
     from priorbake.scene import load_scene
@@ -140,7 +140,7 @@ def run(model_name, scene, data_root, cache_dir, weights, spec, device, scale, s
                     "interrupted; the views written so far are kept: rerun the same command to resume"
                 ) from None
         if confidence_mode == "consistency" and summary.status == "complete":
-            from priorbake.consistency import compute_consistency
+            from priorbake.derive.consistency import compute_consistency
 
             derived = compute_consistency(path, summary.prior, force=force)
             summary.notes.append(f"consistency confidence in prior '{derived.target}' ({derived.written} views written)")
@@ -198,8 +198,8 @@ def _print_summary(summary, model) -> None:
 def inspect(cache_path, validate, preview, priors, as_json):
     """Report what a cache holds."""
     from priorbake.cache.reader import open_cache
-    from priorbake.inspect import inspect_cache
-    from priorbake.preview import write_preview
+    from priorbake.report.inspection import inspect_cache
+    from priorbake.report.preview import write_preview
 
     with user_errors():
         report = inspect_cache(cache_path, validate=validate)
@@ -302,7 +302,7 @@ def status(cache_path, prior_name):
 @click.option("--force", is_flag=True, help="Recompute views already done, or with other parameters.")
 def confidence(cache_path, prior_name, neighbours, tau, use_normals, depth_prior, target, force):
     """Derive a multi-view consistency confidence for a cached prior."""
-    from priorbake.consistency import compute_consistency
+    from priorbake.derive.consistency import compute_consistency
 
     with user_errors():
         with Progress(TextColumn("[bold]consistency"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
@@ -329,7 +329,7 @@ def confidence(cache_path, prior_name, neighbours, tau, use_normals, depth_prior
 @click.option("--split", help="Blender scenes: the split [default: the baked one].")
 def export(cache_path, prior_name, fmt, out_dir, overwrite, scene_root, split):
     """Write a cached prior in the layout another trainer reads."""
-    from priorbake.train.export import export_cache
+    from priorbake.export.formats import export_cache
 
     with user_errors():
         result = export_cache(cache_path, prior_name, fmt, out_dir, overwrite=overwrite,
@@ -350,7 +350,7 @@ def export(cache_path, prior_name, fmt, out_dir, overwrite, scene_root, split):
 @click.option("--plot", type=click.Path(dir_okay=False), help="Write the sparsification curves as a PNG.")
 def eval_(cache_path, priors, scene_root, per_view, as_json, plot):
     """Measure priors against the scene's ground-truth depth and normals."""
-    from priorbake.evaluate import evaluate_cache, plot_sparsification
+    from priorbake.evaluate.evaluation import evaluate_cache, plot_sparsification
 
     with user_errors():
         report = evaluate_cache(cache_path, list(priors), scene_root)
@@ -365,7 +365,7 @@ def eval_(cache_path, priors, scene_root, per_view, as_json, plot):
 
 
 def _print_eval(report, per_view: bool) -> None:
-    from priorbake.evaluate import TABLE_COLUMNS
+    from priorbake.evaluate.evaluation import TABLE_COLUMNS
 
     table = Table(*[title for _, title, _ in TABLE_COLUMNS], title=f"eval {report.cache_path}")
     for row in report.table_rows(per_view=per_view):
@@ -391,13 +391,13 @@ def demo(out_dir, model_name, weights, views, size, device):
     import time
     from pathlib import Path
 
-    from priorbake.bake import bake
+    from priorbake.bake.pipeline import bake
     from priorbake.cache.layout import store_path
     from priorbake.cache.reader import open_cache
-    from priorbake.evaluate import evaluate_cache, plot_sparsification
-    from priorbake.inspect import inspect_cache
+    from priorbake.evaluate.evaluation import evaluate_cache, plot_sparsification
     from priorbake.models.registry import load_model
-    from priorbake.preview import write_preview
+    from priorbake.report.inspection import inspect_cache
+    from priorbake.report.preview import write_preview
     from priorbake.scene import load_scene
     from priorbake.scene.synthetic import generate_scene
 

@@ -1,6 +1,6 @@
 """The plane-sweep cost machinery: normalised images, pooled NCC volumes, winners.
 
-Pure numpy + OpenCV functions behind :class:`priorbake.models.planesweep.PlaneSweepModel`
+Pure numpy + OpenCV functions behind :class:`priorbake.models.planesweep.model.PlaneSweepModel`
 (its module docstring describes the method). Shapes: H, W the working size,
 D planes, N neighbours.
 """

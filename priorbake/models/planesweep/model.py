@@ -41,15 +41,10 @@ import cv2
 import numpy as np
 
 from priorbake.errors import InputError
-from priorbake.geometry import (
-    camera_centers,
-    relative_pose,
-    resize_map,
-    scale_intrinsics,
-    view_neighbours,
-)
+from priorbake.geometry.cameras import camera_centers, relative_pose, view_neighbours
+from priorbake.geometry.resample import resize_map, scale_intrinsics
 from priorbake.models.base import Batch, BatchResult, PriorModel, ViewPrediction
-from priorbake.models.sweep_cost import (
+from priorbake.models.planesweep.cost import (
     _band_winner,
     _coarse_size,
     _coarse_window,

@@ -22,10 +22,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from priorbake import geometry
-from priorbake.align import ViewFailed, check_prediction, finish_view, pass_similarity, scene_depth
+from priorbake.bake.align import (
+    ViewFailed,
+    check_prediction,
+    finish_view,
+    pass_similarity,
+    scene_depth,
+)
 from priorbake.cache.writer import CacheWriter, PriorWriter
 from priorbake.errors import InputError
+from priorbake.geometry.confidence import normalize_confidence
+from priorbake.geometry.resample import scale_intrinsics
 from priorbake.models.base import Batch, BatchResult, PriorModel
 from priorbake.scene.images import LoadedImage, load_image
 from priorbake.scene.types import Scene, View
@@ -74,7 +81,7 @@ def scale_scene(scene: Scene, scale: float) -> Scene:
             replace(
                 v,
                 size=size,
-                K=geometry.scale_intrinsics(v.K, v.size, size),
+                K=scale_intrinsics(v.K, v.size, size),
                 points2d=None if v.points2d is None else v.points2d * factor,
             )
         )
@@ -228,7 +235,7 @@ class _Writer(threading.Thread):
                 continue
             conf = None
             if pred.confidence_raw is not None:
-                conf = geometry.normalize_confidence(pred.confidence_raw.astype(np.float32), masks.get(j))
+                conf = normalize_confidence(pred.confidence_raw.astype(np.float32), masks.get(j))
             depth, _, method = scene_depth(self.scene.views[j], pred.depth_model.astype(np.float32),
                                            self.model.depth_kind, conf, similarity)
             if method != "none":

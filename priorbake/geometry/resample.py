@@ -9,7 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from priorbake._checks import _as_K, _as_size, _require_float, _require_shape
+from priorbake.checks import as_K, as_size, require_float, require_shape
 from priorbake.errors import InputError
 
 __all__ = ["resize_depth_edge_aware", "resize_map", "resize_normals", "sample_bilinear", "scale_intrinsics"]
@@ -52,8 +52,8 @@ def resize_map(x: np.ndarray, size: tuple[int, int], interpolation: str = "linea
         (h, w) or (h, w, C); float64 input stays float64, other floats become float32.
     """
     x = np.asarray(x)
-    _require_shape("x", x, (None, None), (None, None, None))
-    w, h = _as_size("size", size)
+    require_shape("x", x, (None, None), (None, None, None))
+    w, h = as_size("size", size)
     if interpolation == "nearest":
         rows = _nearest_index(x.shape[0], h)
         cols = _nearest_index(x.shape[1], w)
@@ -62,7 +62,7 @@ def resize_map(x: np.ndarray, size: tuple[int, int], interpolation: str = "linea
         raise InputError(
             f"interpolation: expected one of linear, nearest, cubic, area, got {interpolation!r}"
         )
-    _require_float("x", x)
+    require_float("x", x)
     if (x.shape[1], x.shape[0]) == (w, h):
         return x.astype(np.float64 if x.dtype == np.float64 else np.float32, copy=True)
     dtype = np.float64 if x.dtype == np.float64 else np.float32
@@ -101,9 +101,9 @@ def resize_depth_edge_aware(
         (h, w) float32.
     """
     depth = np.asarray(depth)
-    _require_shape("depth", depth, (None, None))
-    _require_float("depth", depth)
-    w, h = _as_size("size", size)
+    require_shape("depth", depth, (None, None))
+    require_float("depth", depth)
+    w, h = as_size("size", size)
     src = depth.astype(np.float32)
     nearest = resize_map(src, (w, h), "nearest")
     if (src.shape[1], src.shape[0]) == (w, h):
@@ -137,9 +137,9 @@ def resize_normals(normal: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         interpolated vector vanishes.
     """
     normal = np.asarray(normal)
-    _require_shape("normal", normal, (None, None, 3))
-    _require_float("normal", normal)
-    w, h = _as_size("size", size)
+    require_shape("normal", normal, (None, None, 3))
+    require_float("normal", normal)
+    w, h = as_size("size", size)
     src = normal.astype(np.float32)
     downscale = w < src.shape[1] or h < src.shape[0]
     out = resize_map(src, (w, h), "area" if downscale else "linear").astype(np.float64)
@@ -164,9 +164,9 @@ def scale_intrinsics(
     Returns:
         (3, 3) float64 intrinsics at ``to_size``.
     """
-    K = _as_K(K)
-    w0, h0 = _as_size("from_size", from_size)
-    w1, h1 = _as_size("to_size", to_size)
+    K = as_K(K)
+    w0, h0 = as_size("from_size", from_size)
+    w1, h1 = as_size("to_size", to_size)
     S = np.diag([w1 / w0, h1 / h0, 1.0])
     return S @ K
 
@@ -186,10 +186,10 @@ def sample_bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
         (P,) or (P, C) float64.
     """
     img = np.asarray(img)
-    _require_shape("img", img, (None, None), (None, None, None))
-    _require_float("img", img)
+    require_shape("img", img, (None, None), (None, None, None))
+    require_float("img", img)
     xy = np.asarray(xy, dtype=np.float64)
-    _require_shape("xy", xy, (None, 2))
+    require_shape("xy", xy, (None, 2))
     h, w = img.shape[:2]
     x, y = xy[:, 0], xy[:, 1]
     with np.errstate(invalid="ignore"):

@@ -3,7 +3,7 @@
 The public export (``input_images`` [S, 3, 518, 518], RGB in [0, 1]) takes
 VGGT's "pad" preprocessing; exports with a dynamic height take "crop"
 preprocessing (both, and their exact inverse, in
-:mod:`priorbake.models.vggt_preprocess`; re-exported here).
+:mod:`priorbake.models.vggt.preprocess`; re-exported here).
 
 Outputs are found by name: ``depth`` [1, S, H, W, 1], ``depth_conf``
 [1, S, H, W] (raw ``1 + exp(x)``), ``pose_enc`` [1, S, 9]; a missing leading
@@ -23,7 +23,7 @@ import numpy as np
 from priorbake.errors import InputError, ShapeError
 from priorbake.models.base import Batch, BatchResult, PriorModel, ViewPrediction
 from priorbake.models.onnx import OnnxModel, TensorSpec, check_contract, open_session, weights_info
-from priorbake.models.vggt_preprocess import (
+from priorbake.models.vggt.preprocess import (
     PATCH,
     PREPROCESS_MODES,
     VGGT_SIZE,
@@ -37,7 +37,7 @@ from priorbake.models.vggt_preprocess import (
     unpad,
     unplace,
 )
-from priorbake.models.windows import plan_windows
+from priorbake.models.vggt.windows import plan_windows
 from priorbake.scene.images import LoadedImage
 from priorbake.scene.types import Scene
 

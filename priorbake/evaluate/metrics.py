@@ -1,7 +1,7 @@
 """Pure metrics of a prior against ground truth: depth and normal errors, confidence quality.
 
 Shapes are in the docstrings; nothing here reads files or a cache
-(:mod:`priorbake.ground_truth` reads the ground truth, :mod:`priorbake.evaluate`
+(:mod:`priorbake.evaluate.ground_truth` reads the ground truth, :mod:`priorbake.evaluate.evaluation`
 compares a cache with it).
 
 Confidence quality follows the sparsification protocol: remove pixels in
@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 # One threshold for the whole method: the bake's affine fit keeps pixels with C > 0.5.
-from priorbake.align import CONFIDENT
+from priorbake.bake.align import CONFIDENT
 from priorbake.errors import ShapeError
 
 __all__ = [

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from priorbake import geometry
 from priorbake.errors import InputError
+from priorbake.geometry.normals import orient_normals
 from priorbake.models.base import Batch, BatchResult, PriorModel, ViewPrediction
 from priorbake.models.onnx import (
     OnnxModel,
@@ -143,7 +143,7 @@ class ModelSpec:
 # --------------------------------------------------------------------------- loading and validation
 
 def _specs_dir():
-    return resources.files("priorbake") / "specs"
+    return resources.files("priorbake.models.spec") / "builtin"
 
 
 def builtin_specs() -> list[str]:
@@ -463,4 +463,4 @@ def _unit_facing(normal: np.ndarray, K: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         inv = np.where(length > 1e-12, np.float32(1.0) / length, np.float32(np.nan)).astype(np.float32)
     n = n * inv[..., None]
-    return geometry.orient_normals(n, K)
+    return orient_normals(n, K)

@@ -6,10 +6,10 @@ import numpy as np
 
 from priorbake.errors import ShapeError
 
-__all__ = ["_as_K", "_as_size", "_require_float", "_require_shape", "_shape_str"]
+__all__ = ["as_K", "as_size", "require_float", "require_shape", "shape_str"]
 
 
-def _shape_str(expected: tuple) -> str:
+def shape_str(expected: tuple) -> str:
     return (
         "("
         + ", ".join("?" if d is None else str(d) for d in expected)
@@ -18,29 +18,29 @@ def _shape_str(expected: tuple) -> str:
     )
 
 
-def _require_shape(name: str, a: np.ndarray, *expected: tuple) -> None:
+def require_shape(name: str, a: np.ndarray, *expected: tuple) -> None:
     """Raise ShapeError unless ``a.shape`` matches one of ``expected`` (None = any)."""
     for exp in expected:
         if a.ndim == len(exp) and all(
             e is None or e == s for e, s in zip(exp, a.shape, strict=True)
         ):
             return
-    wanted = " or ".join(_shape_str(e) for e in expected)
+    wanted = " or ".join(shape_str(e) for e in expected)
     raise ShapeError(f"{name}: expected shape {wanted}, got {tuple(a.shape)}")
 
 
-def _require_float(name: str, a: np.ndarray) -> None:
+def require_float(name: str, a: np.ndarray) -> None:
     if not np.issubdtype(a.dtype, np.floating):
         raise ShapeError(f"{name}: expected a floating dtype, got {a.dtype}")
 
 
-def _as_K(K) -> np.ndarray:
+def as_K(K) -> np.ndarray:
     K = np.asarray(K, dtype=np.float64)
-    _require_shape("K", K, (3, 3))
+    require_shape("K", K, (3, 3))
     return K
 
 
-def _as_size(name: str, size) -> tuple[int, int]:
+def as_size(name: str, size) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in size)
     except (TypeError, ValueError):

@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from priorbake.errors import InputError, ShapeError
-from priorbake.geometry import camera_centers, view_neighbours
+from priorbake.geometry.cameras import camera_centers, view_neighbours
 from priorbake.models.base import Batch
 
 __all__ = ["describe_plan", "plan_windows"]

@@ -30,7 +30,7 @@ silhouette; ``interpolation="nearest"`` keeps one more pixel at silhouettes.
 Layers: :func:`project_depth`, :func:`warp_depth` and :func:`consistency_score`
 work on arrays of one reference view and its neighbours;
 :func:`consistency_confidence` works on in-memory (or lazily loaded) lists of
-views. :mod:`priorbake.consistency` runs them over a cache.
+views. :mod:`priorbake.derive.consistency` runs them over a cache.
 """
 
 from __future__ import annotations
@@ -40,8 +40,9 @@ from collections.abc import Mapping, Sequence
 import cv2
 import numpy as np
 
-from priorbake import geometry
 from priorbake.errors import InputError, ShapeError
+from priorbake.geometry.cameras import relative_pose
+from priorbake.geometry.confidence import normalize_confidence
 
 __all__ = [
     "consistency_confidence",
@@ -121,7 +122,7 @@ def _relative_homography(ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_world, p
     the padding are folded into G and q, so the per-pixel work is a few
     multiply-adds).
     """
-    R_rel, t_rel = geometry.relative_pose(ref_cam_from_world, nbr_cam_from_world)
+    R_rel, t_rel = relative_pose(ref_cam_from_world, nbr_cam_from_world)
     to_index = np.array([[1.0, 0.0, pad - 0.5], [0.0, 1.0, pad - 0.5], [0.0, 0.0, 1.0]])
     from_index = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
     G = to_index @ nbr_K @ R_rel @ np.linalg.inv(ref_K) @ from_index
@@ -335,7 +336,7 @@ def _normalise(raw: np.ndarray) -> np.ndarray:
     if not valid.any() or not np.nanmax(raw) > 0:
         # Nothing confirmed anywhere: min-max would turn a constant 0 into 1.
         return np.zeros(raw.shape, np.float32)
-    return geometry.normalize_confidence(raw, valid)
+    return normalize_confidence(raw, valid)
 
 
 def consistency_confidence(

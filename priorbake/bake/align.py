@@ -11,8 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from priorbake import geometry
 from priorbake.errors import InputError
+from priorbake.geometry.cameras import camera_centers
+from priorbake.geometry.confidence import normalize_confidence
+from priorbake.geometry.fitting import robust_fit_scale_shift, umeyama_sim3
+from priorbake.geometry.normals import normals_from_depth, orient_normals
+from priorbake.geometry.resample import sample_bilinear
 from priorbake.models.base import ViewPrediction
 from priorbake.scene.types import View
 
@@ -80,10 +84,10 @@ def pass_similarity(
     indices = sorted(predicted_cam_from_world)
     if len(indices) < 3:
         return f"{len(indices)} cameras in the pass (a similarity needs 3 that are not collinear)"
-    src = geometry.camera_centers(np.stack([predicted_cam_from_world[i] for i in indices]))
+    src = camera_centers(np.stack([predicted_cam_from_world[i] for i in indices]))
     dst = np.stack([scene_views[i].camera_center for i in indices])
     try:
-        scale, R, t = geometry.umeyama_sim3(src, dst)
+        scale, R, t = umeyama_sim3(src, dst)
     except InputError as exc:
         return str(exc)
     residual = dst - (scale * (R @ src.T).T + t)
@@ -139,15 +143,15 @@ def align_to_sparse(
         xy, z = xy[keep], z[keep]
     if len(z) < MIN_SPARSE_POINTS:
         return f"{len(z)} usable sparse points (needs {MIN_SPARSE_POINTS})"
-    sampled = geometry.sample_bilinear(depth_model, xy)
+    sampled = sample_bilinear(depth_model, xy)
     target = 1.0 / z if depth_kind == "disparity" else z
     try:
-        scale, shift, _, inliers = geometry.robust_fit_scale_shift(sampled, target)
+        scale, shift, _, inliers = robust_fit_scale_shift(sampled, target)
     except InputError as exc:
         return str(exc)
     depth = apply_scale_shift(depth_model, scale, shift, depth_kind)
     depth = np.where(depth > 0, depth, np.nan).astype(np.float32)
-    at_points = geometry.sample_bilinear(depth, xy[inliers])
+    at_points = sample_bilinear(depth, xy[inliers])
     ok = np.isfinite(at_points)
     rmse = float(np.sqrt(np.mean((at_points[ok] - z[inliers][ok]) ** 2))) if ok.any() else float("nan")
     return depth, np.array([scale, shift, rmse])
@@ -206,18 +210,18 @@ def finish_view(
     """
     confidence = None
     if pred.confidence_raw is not None:
-        confidence = geometry.normalize_confidence(pred.confidence_raw.astype(np.float32), mask)
+        confidence = normalize_confidence(pred.confidence_raw.astype(np.float32), mask)
     depth_model = None if pred.depth_model is None else pred.depth_model.astype(np.float32)
     depth, alignment, method = None, np.full(3, np.nan), "none"
     if depth_model is not None:
         depth, alignment, method = scene_depth(view, depth_model, depth_kind, confidence, similarity)
     if pred.normal is not None:
-        normal = geometry.orient_normals(pred.normal.astype(np.float32), view.K)
+        normal = orient_normals(pred.normal.astype(np.float32), view.K)
     elif method != "none":
-        normal = geometry.normals_from_depth(depth, view.K)
+        normal = normals_from_depth(depth, view.K)
     elif depth_model is not None and depth_kind in ("relative", "metric"):
         # Depth up to scale still has the right normals; disparity does not.
-        normal = geometry.normals_from_depth(depth_model, view.K)
+        normal = normals_from_depth(depth_model, view.K)
     else:
         normal = np.full((*reversed(view.size), 3), np.nan, dtype=np.float32)
     return AlignedView(

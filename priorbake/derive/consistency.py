@@ -3,7 +3,7 @@
 A monocular prior (Depth-Anything, StableNormal, ...) carries no confidence,
 which is why it hurts reconstruction where it is wrong. Once its depth is
 aligned to scene units, the scene's other posed views can vouch for it:
-:mod:`priorbake.reprojection` scores each pixel by how well the nearest views'
+:mod:`priorbake.derive.reprojection` scores each pixel by how well the nearest views'
 depths agree with it (the score is defined there). This module runs that score
 over a cache: :func:`iter_consistency` yields it view by view with memory
 bounded by the neighbourhood size, not by the number of views, and
@@ -20,11 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from priorbake import geometry
-from priorbake.errors import InputError
-
 # The warp internals stay importable from here: bench/bench_consistency.py times them.
-from priorbake.reprojection import (
+from priorbake.derive.reprojection import (
     _clean_depth,
     _interp_flag,
     _relative_homography,  # noqa: F401
@@ -35,6 +32,8 @@ from priorbake.reprojection import (
     project_depth,
     warp_depth,
 )
+from priorbake.errors import InputError
+from priorbake.geometry.cameras import view_neighbours
 
 __all__ = [
     "ConsistencyResult",
@@ -174,7 +173,7 @@ def iter_consistency(
     done_idx = np.flatnonzero(done)
     if len(done_idx) < 2:
         raise InputError(f"{cache.path}: prior '{prior}' has {len(done_idx)} finished views; consistency needs 2 or more")
-    local = geometry.view_neighbours(cache.cam_from_world[done_idx], neighbours)
+    local = view_neighbours(cache.cam_from_world[done_idx], neighbours)
     nbr_of = {int(v): done_idx[row] for v, row in zip(done_idx, local, strict=True)}
     capacity = 2 * (local.shape[1] + 1)
     depths = _LRU(lambda i: _clean_depth(geometry_prior[i].depth), capacity)

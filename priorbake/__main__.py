@@ -1,0 +1,5 @@
+"""``python -m priorbake``: the command line."""
+
+from priorbake.cli import main
+
+main()

@@ -1,0 +1,1 @@
+"""Cache to cache: priors derived from other priors (multi-view consistency confidence)."""

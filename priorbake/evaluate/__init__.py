@@ -1,0 +1,1 @@
+"""Priors against ground truth: metrics, ground-truth readers, the per-cache evaluation."""

@@ -1,0 +1,1 @@
+"""Cache to files: the layouts other trainers read."""

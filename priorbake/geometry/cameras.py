@@ -1,0 +1,194 @@
+"""Cameras: centres, look-at poses, relative poses, neighbours, pixel rays, projection.
+
+OpenCV axes; K uses COLMAP's pixel convention (the top-left pixel's centre is (0.5, 0.5)).
+
+Shapes use the same letters everywhere: V views, H, W image rows and columns,
+P points, ``...`` any batch axes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from priorbake.checks import as_K, as_size, require_float, require_shape
+from priorbake.errors import InputError
+
+__all__ = ["backproject", "camera_centers", "look_at", "pixel_rays", "project", "relative_pose", "separable_rays", "view_neighbours"]
+
+
+def camera_centers(cam_from_world: np.ndarray) -> np.ndarray:
+    """Camera centres ``-R^T t``.
+
+    Args:
+        cam_from_world: (V, 3, 4) float.
+    Returns:
+        (V, 3) float64.
+    """
+    cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
+    if cam_from_world.ndim != 3 or cam_from_world.shape[1:] != (3, 4):
+        raise ValueError(f"cam_from_world: expected shape (V, 3, 4), got {cam_from_world.shape}")
+    R = cam_from_world[:, :, :3]
+    t = cam_from_world[:, :, 3]
+    return -np.einsum("vji,vj->vi", R, t)
+
+
+def look_at(centre, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """The OpenCV ``cam_from_world`` of a camera at ``centre`` looking at ``target``.
+
+    Image x is ``forward x up`` (right), image y is ``forward x right`` (down),
+    so ``up`` points up in the image.
+
+    Args:
+        centre: (3,) camera centre. target: (3,) point on the optical axis.
+        up: (3,) world direction that appears up; not parallel to the axis.
+    Returns:
+        (3, 4) float64 ``[R|t]``.
+    """
+    centre = np.asarray(centre, dtype=np.float64).reshape(3)
+    forward = np.asarray(target, dtype=np.float64).reshape(3) - centre
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, np.asarray(up, dtype=np.float64).reshape(3))
+    norm = np.linalg.norm(right)
+    if norm == 0:
+        raise InputError(f"look_at: up {tuple(up)} is parallel to the viewing direction")
+    right /= norm
+    R = np.stack([right, np.cross(forward, right), forward])
+    return np.concatenate([R, (-R @ centre)[:, None]], axis=1)
+
+
+def relative_pose(src_cam_from_world: np.ndarray, dst_cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``dst_from_src``: the rigid map from one camera's frame to another's.
+
+    Args:
+        src_cam_from_world: (3, 4). dst_cam_from_world: (3, 4).
+    Returns:
+        R (3, 3) and t (3,) float64 with ``x_dst = R @ x_src + t``.
+    """
+    src = np.asarray(src_cam_from_world, dtype=np.float64)
+    dst = np.asarray(dst_cam_from_world, dtype=np.float64)
+    require_shape("src_cam_from_world", src, (3, 4))
+    require_shape("dst_cam_from_world", dst, (3, 4))
+    R = dst[:, :3] @ src[:, :3].T
+    return R, dst[:, 3] - R @ src[:, 3]
+
+
+def view_neighbours(cam_from_world: np.ndarray, k: int) -> np.ndarray:
+    """The ``k`` nearest views of every view, by camera centre and viewing direction.
+
+    The distance adds the centre distance (in units of the median nearest-
+    neighbour baseline, so it is scale-free) and the angle between optical axes
+    (1 - cos, doubled), so that cameras side by side but looking away from each
+    other are not neighbours. Ties break by index, so the result is deterministic.
+
+    Args:
+        cam_from_world: (V, 3, 4) float.
+        k: neighbours per view, clipped to V - 1.
+    Returns:
+        (V, min(k, V - 1)) int64 view indices, nearest first.
+    """
+    centres = camera_centers(cam_from_world)
+    n_views = centres.shape[0]
+    k = int(min(max(k, 0), n_views - 1))
+    if k == 0:
+        return np.zeros((n_views, 0), dtype=np.int64)
+    dist = np.linalg.norm(centres[:, None, :] - centres[None, :, :], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    baseline = float(np.median(dist.min(axis=1)))
+    if not np.isfinite(baseline) or baseline <= 0:
+        baseline = 1.0
+    axes = np.asarray(cam_from_world, dtype=np.float64)[:, 2, :3]  # optical axis = R's third row
+    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    angle_cost = 2.0 * (1.0 - np.clip(axes @ axes.T, -1.0, 1.0))
+    score = dist / baseline + angle_cost
+    np.fill_diagonal(score, np.inf)
+    order = np.lexsort((np.broadcast_to(np.arange(n_views), score.shape), score), axis=1)
+    return order[:, :k].astype(np.int64)
+
+
+
+
+def separable_rays(K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Per-column x and per-row y of the z = 1 rays when K has no skew, else None.
+
+    Without skew the rays are separable, so the hot paths (normals, orientation)
+    work on (W,) and (H,) vectors instead of an (H, W, 3) ray grid.
+    """
+    if K[0, 1] != 0 or K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] == 0:
+        return None
+    w, h = size
+    k = K / K[2, 2]
+    x = (np.arange(w, dtype=np.float64) + 0.5 - k[0, 2]) / k[0, 0]
+    y = (np.arange(h, dtype=np.float64) + 0.5 - k[1, 2]) / k[1, 1]
+    return x, y
+
+
+def pixel_rays(K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Camera-frame rays through the pixel centres, scaled so that z = 1.
+
+    Pixel (col j, row i) has its centre at (j + 0.5, i + 0.5).
+
+    Args:
+        K: (3, 3) pinhole intrinsics.
+        size: (w, h) image size.
+    Returns:
+        (H, W, 3) float64 rays (x, y, 1).
+    """
+    K = as_K(K)
+    w, h = as_size("size", size)
+    axes = separable_rays(K, (w, h))
+    if axes is not None:
+        rays = np.ones((h, w, 3), dtype=np.float64)
+        rays[..., 0] = axes[0][None, :]
+        rays[..., 1] = axes[1][:, None]
+        return rays
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64) + 0.5, np.arange(h, dtype=np.float64) + 0.5)
+    pix = np.stack([u, v, np.ones_like(u)], axis=-1)
+    rays = pix @ np.linalg.inv(K).T
+    return rays / rays[..., 2:3]
+
+
+def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points of a z-depth map.
+
+    Args:
+        depth: (H, W) float z-depth, NaN where invalid.
+        K: (3, 3) intrinsics of the map.
+    Returns:
+        (H, W, 3) float64 points; NaN where depth is NaN.
+    """
+    depth = np.asarray(depth)
+    require_shape("depth", depth, (None, None))
+    require_float("depth", depth)
+    h, w = depth.shape
+    return pixel_rays(K, (w, h)) * depth.astype(np.float64)[..., None]
+
+
+
+
+def project(
+    points_world: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Project world points into a camera.
+
+    Args:
+        points_world: (P, 3) float world points.
+        K: (3, 3) intrinsics.
+        cam_from_world: (3, 4) [R|t].
+    Returns:
+        xy: (P, 2) float64 pixel coordinates (+0.5 convention), NaN where z <= 0.
+        z: (P,) float64 camera-frame depth.
+    """
+    points_world = np.asarray(points_world, dtype=np.float64)
+    require_shape("points_world", points_world, (None, 3))
+    K = as_K(K)
+    cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
+    require_shape("cam_from_world", cam_from_world, (3, 4))
+    cam = points_world @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+    z = cam[:, 2].copy()
+    uvw = cam @ K.T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        xy = uvw[:, :2] / uvw[:, 2:3]
+        xy[~(z > 0)] = np.nan
+    return xy, z
+
+

@@ -1,0 +1,192 @@
+"""Fits: scale and shift (least squares, robust) and Sim(3) (Umeyama).
+
+Shapes use the same letters everywhere: V views, H, W image rows and columns,
+P points, ``...`` any batch axes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from priorbake.checks import require_shape
+from priorbake.errors import InputError
+
+__all__ = ["fit_scale_shift", "robust_fit_scale_shift", "umeyama_sim3"]
+
+
+def _paired(x, y, weights=None):
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    require_shape("x", x, (None,))
+    require_shape("y", y, (x.shape[0],))
+    ok = np.isfinite(x) & np.isfinite(y)
+    w = None
+    if weights is not None:
+        w = np.asarray(weights, dtype=np.float64)
+        require_shape("weights", w, (x.shape[0],))
+        ok &= np.isfinite(w) & (w > 0)
+    return x, y, w, ok
+
+
+def _lstsq_line(x: np.ndarray, y: np.ndarray, w: np.ndarray | None) -> tuple[float, float]:
+    if w is None:
+        w = np.ones_like(x)
+    ws = w.sum()
+    mx = (w * x).sum() / ws
+    my = (w * y).sum() / ws
+    var = (w * (x - mx) ** 2).sum()
+    if not var > 1e-300:
+        raise InputError(
+            "scale/shift fit: x is constant over the points; need at least 2 distinct values"
+        )
+    scale = (w * (x - mx) * (y - my)).sum() / var
+    return float(scale), float(my - scale * mx)
+
+
+def fit_scale_shift(
+    x: np.ndarray, y: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[float, float]:
+    """Weighted least squares ``y ~ scale * x + shift``.
+
+    Pairs with a non-finite value (or a weight <= 0) are ignored.
+
+    Args:
+        x: (P,) float.
+        y: (P,) float.
+        weights: (P,) float or None.
+    Returns:
+        (scale, shift) floats.
+    Raises:
+        InputError: fewer than 2 usable points, or x constant.
+    """
+    x, y, w, ok = _paired(x, y, weights)
+    if ok.sum() < 2:
+        raise InputError(f"scale/shift fit: need at least 2 finite points, got {int(ok.sum())}")
+    return _lstsq_line(x[ok], y[ok], None if w is None else w[ok])
+
+
+def robust_fit_scale_shift(
+    x: np.ndarray,
+    y: np.ndarray,
+    *,
+    threshold: float | None = None,
+    iterations: int = 200,
+    seed: int = 0,
+) -> tuple[float, float, float, np.ndarray]:
+    """Outlier-robust ``y ~ scale * x + shift``.
+
+    Candidate lines through random pairs (a fixed seed, so the result is
+    deterministic) are scored by the median absolute residual (least median of
+    squares, which tolerates up to half outliers); with a ``threshold`` they
+    are scored by inlier count instead. Without a threshold, the inlier
+    threshold is 3 x 1.4826 x MAD of the best candidate's residuals. The result
+    is the least-squares line over the inliers, refined twice.
+
+    Args:
+        x: (P,) float.
+        y: (P,) float.
+        threshold: inlier residual bound in units of y, or None.
+        iterations: random pairs tried.
+        seed: seed of the pair sampler.
+    Returns:
+        (scale, shift, rmse over inliers, inliers (P,) bool).
+    Raises:
+        InputError: fewer than 2 finite points, or x constant.
+    """
+    x, y, _, ok = _paired(x, y)
+    n_ok = int(ok.sum())
+    if n_ok < 2:
+        raise InputError(f"scale/shift fit: need at least 2 finite points, got {n_ok}")
+    idx = np.flatnonzero(ok)
+    xs, ys = x[idx], y[idx]
+    rng = np.random.default_rng(seed)
+    # Score candidates on a bounded subset: medians over millions of pixels per try are wasteful.
+    score_idx = (
+        rng.choice(n_ok, size=min(n_ok, 4000), replace=False) if n_ok > 4000 else np.arange(n_ok)
+    )
+    sx, sy = xs[score_idx], ys[score_idx]
+    best, best_score = None, np.inf
+    pairs = rng.integers(0, n_ok, size=(max(int(iterations), 1), 2))
+    dx = xs[pairs[:, 1]] - xs[pairs[:, 0]]
+    usable = (pairs[:, 0] != pairs[:, 1]) & (dx != 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slopes = (ys[pairs[:, 1]] - ys[pairs[:, 0]]) / dx
+    shifts = ys[pairs[:, 0]] - slopes * xs[pairs[:, 0]]
+    # Candidates are scored in blocks: one (block, P) residual matrix at a time.
+    for start in range(0, len(pairs), 64):
+        sl = slice(start, start + 64)
+        ok_block = usable[sl]
+        if not ok_block.any():
+            continue
+        s_blk, t_blk = slopes[sl][ok_block], shifts[sl][ok_block]
+        r = np.abs(sy[None, :] - (s_blk[:, None] * sx[None, :] + t_blk[:, None]))
+        if threshold is None:
+            scores = np.median(r, axis=1)
+        else:
+            scores = -(r <= threshold).sum(axis=1).astype(np.float64) + r.mean(axis=1) * 1e-12
+        k = int(np.argmin(scores))
+        if scores[k] < best_score:
+            best, best_score = (float(s_blk[k]), float(t_blk[k])), float(scores[k])
+    if best is None:
+        best = _lstsq_line(xs, ys, None)
+    s, t = best
+    y_span = float(np.ptp(ys)) or 1.0
+    for _ in range(3):
+        signed = ys - (s * xs + t)
+        r = np.abs(signed)
+        if threshold is None:
+            mad = float(np.median(np.abs(signed - np.median(signed))))
+            thr = max(3.0 * 1.4826 * mad, 1e-9 * y_span)
+        else:
+            thr = float(threshold)
+        inl = r <= thr
+        if inl.sum() < 2 or np.ptp(xs[inl]) == 0:
+            break
+        s, t = _lstsq_line(xs[inl], ys[inl], None)
+    r = ys - (s * xs + t)
+    inl = np.abs(r) <= thr
+    inliers = np.zeros(x.shape[0], dtype=bool)
+    inliers[idx[inl]] = True
+    rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
+    return float(s), float(t), rmse, inliers
+
+
+
+
+def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity ``dst ~ scale * R @ src + t`` (Umeyama 1991).
+
+    Args:
+        src: (P, 3) float points, P >= 3, not collinear.
+        dst: (P, 3) float corresponding points.
+    Returns:
+        scale: float > 0; R: (3, 3) float64 rotation (det +1); t: (3,) float64.
+    Raises:
+        InputError: fewer than 3 points, non-finite values, or collinear/coincident points.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    require_shape("src", src, (None, 3))
+    require_shape("dst", dst, (src.shape[0], 3))
+    n = src.shape[0]
+    if n < 3:
+        raise InputError(f"Sim(3) fit: need at least 3 corresponding points, got {n}")
+    if not (np.isfinite(src).all() and np.isfinite(dst).all()):
+        raise InputError("Sim(3) fit: points contain NaN or inf; drop them before fitting")
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    sc, dc = src - mu_s, dst - mu_d
+    var_s = float((sc**2).sum() / n)
+    cov = dc.T @ sc / n
+    U, D, Vt = np.linalg.svd(cov)
+    sv_src = np.linalg.svd(sc, compute_uv=False)
+    if var_s <= 0 or sv_src[1] <= 1e-9 * sv_src[0] or D[1] <= 1e-12 * max(D[0], 1e-300):
+        raise InputError(
+            "Sim(3) fit: the points are collinear or coincident; need 3 or more points spanning a plane"
+        )
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    scale = float(np.trace(np.diag(D) @ S) / var_s)
+    t = mu_d - scale * R @ mu_s
+    return scale, R, t

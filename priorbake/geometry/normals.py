@@ -1,0 +1,89 @@
+"""Normals: from depth as PGSR computes them, and oriented to face the camera.
+
+Shapes use the same letters everywhere: V views, H, W image rows and columns,
+P points, ``...`` any batch axes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from priorbake.checks import as_K, require_float, require_shape
+from priorbake.geometry.cameras import pixel_rays, separable_rays
+
+__all__ = ["normals_from_depth", "orient_normals"]
+
+
+def orient_normals(normal: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Flip normals so that they face the camera (n . ray < 0).
+
+    Args:
+        normal: (H, W, 3) float camera-frame normals, NaN where invalid.
+        K: (3, 3) intrinsics of the map.
+    Returns:
+        (H, W, 3) same dtype as ``normal``; NaN stays NaN.
+    """
+    normal = np.asarray(normal)
+    require_shape("normal", normal, (None, None, 3))
+    require_float("normal", normal)
+    h, w = normal.shape[:2]
+    axes = separable_rays(as_K(K), (w, h))
+    if axes is None:
+        facing = np.einsum("hwc,hwc->hw", normal.astype(np.float64), pixel_rays(K, (w, h)))
+    else:
+        x, y = (a.astype(normal.dtype) for a in axes)
+        facing = normal[..., 0] * x[None, :] + normal[..., 1] * y[:, None] + normal[..., 2]
+    return np.where((facing > 0)[..., None], -normal, normal).astype(normal.dtype, copy=False)
+
+
+def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Unit normals of a depth map, as PGSR computes them from rendered depth.
+
+    Every pixel is back-projected with K; the normal is the normalised cross
+    product of the central differences p[i, j+1] - p[i, j-1] and
+    p[i+1, j] - p[i-1, j], oriented to face the camera. Border pixels and
+    pixels with a NaN neighbour (or a degenerate cross product) are NaN.
+
+    Args:
+        depth: (H, W) float z-depth, NaN where invalid.
+        K: (3, 3) intrinsics of the map.
+    Returns:
+        (H, W, 3) float32 camera-frame unit normals.
+    """
+    depth = np.asarray(depth)
+    require_shape("depth", depth, (None, None))
+    require_float("depth", depth)
+    K = as_K(K)
+    h, w = depth.shape
+    out = np.full((h, w, 3), np.nan, dtype=np.float32)
+    if h < 3 or w < 3:
+        return out
+    axes = separable_rays(K, (w, h))
+    if axes is None:
+        rays = pixel_rays(K, (w, h))
+        X, Y = rays[..., 0] * depth, rays[..., 1] * depth
+    else:
+        # float32 maps stay float32: the normal of a float32 depth is no better in float64.
+        dt = np.float64 if depth.dtype == np.float64 else np.float32
+        d = depth.astype(dt, copy=False)
+        X = axes[0].astype(dt)[None, :] * d
+        Y = axes[1].astype(dt)[:, None] * d
+    Z = depth
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ax, ay, az = (c[1:-1, 2:] - c[1:-1, :-2] for c in (X, Y, Z))
+        bx, by, bz = (c[2:, 1:-1] - c[:-2, 1:-1] for c in (X, Y, Z))
+        nx = ay * bz - az * by
+        ny = az * bx - ax * bz
+        nz = ax * by - ay * bx
+        length = np.sqrt(nx * nx + ny * ny + nz * nz)
+        inv = np.where(length > 0, 1.0 / length, np.nan)
+        # The point itself is the viewing ray (camera centre at the origin).
+        facing = nx * X[1:-1, 1:-1] + ny * Y[1:-1, 1:-1] + nz * Z[1:-1, 1:-1]
+        sign = np.where(facing > 0, -inv, inv)
+        sign = np.where(np.isfinite(Z[1:-1, 1:-1]), sign, np.nan)
+        out[1:-1, 1:-1, 0] = nx * sign
+        out[1:-1, 1:-1, 1] = ny * sign
+        out[1:-1, 1:-1, 2] = nz * sign
+    return out
+
+

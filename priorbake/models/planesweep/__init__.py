@@ -1,0 +1,1 @@
+"""Weights-free plane-sweep stereo: the model and its matching cost."""

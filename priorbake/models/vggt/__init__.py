@@ -1,0 +1,1 @@
+"""VGGT: the multi-view model, its pre- and post-processing, and window planning."""

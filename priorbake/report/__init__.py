@@ -1,0 +1,1 @@
+"""What a person reads: inspection and validation of a cache, previews, plots."""
