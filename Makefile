@@ -36,6 +36,7 @@ test-fast: install
 
 lint: install
 	$(BIN)/ruff check priorbake tests bench
+	$(BIN)/ruff format --check priorbake tests bench
 
 demo: install
 	$(PRIORBAKE) demo --out demo-out

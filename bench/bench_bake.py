@@ -26,11 +26,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout
 
+from tests.onnx_builders import conv_standin, da2_model  # noqa: E402
+from tests.scenes import write_colmap_scene  # noqa: E402
+
 from priorbake.bake.pipeline import bake  # noqa: E402
 from priorbake.models.registry import load_model  # noqa: E402
 from priorbake.scene import load_scene  # noqa: E402
-from tests.onnx_builders import conv_standin, da2_model  # noqa: E402
-from tests.scenes import write_colmap_scene  # noqa: E402
 
 
 def overhead(tmp: Path, views: int) -> dict:
@@ -42,8 +43,12 @@ def overhead(tmp: Path, views: int) -> dict:
     started = time.perf_counter()
     summary = bake(scene, model, tmp / "cache.zarr")
     wall = time.perf_counter() - started
-    return {"views": views, "wall_s": wall, "session_run_s": summary.seconds_in_model,
-            "ratio": wall / summary.seconds_in_model}
+    return {
+        "views": views,
+        "wall_s": wall,
+        "session_run_s": summary.seconds_in_model,
+        "ratio": wall / summary.seconds_in_model,
+    }
 
 
 def peak_child(views: int, tmp: Path) -> dict:
@@ -81,14 +86,18 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         o = overhead(Path(tmp) / "o", args.views)
-    print(f"bake overhead: {o['views']} views 640x480, wall {o['wall_s']:.2f} s, inside session.run "
-          f"{o['session_run_s']:.2f} s, ratio {o['ratio']:.3f} (target <= 1.10)")
+    print(
+        f"bake overhead: {o['views']} views 640x480, wall {o['wall_s']:.2f} s, inside session.run "
+        f"{o['session_run_s']:.2f} s, ratio {o['ratio']:.3f} (target <= 1.10)"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "m").mkdir()
         m = memory(Path(tmp) / "m", args.small, args.large)
-    print(f"bake peak RSS: {m['small']['views']} views {m['small']['peak_kib'] / 1024:.0f} MiB, "
-          f"{m['large']['views']} views {m['large']['peak_kib'] / 1024:.0f} MiB, ratio {m['ratio']:.3f} "
-          f"(target <= 1.10: memory does not grow with the number of views)")
+    print(
+        f"bake peak RSS: {m['small']['views']} views {m['small']['peak_kib'] / 1024:.0f} MiB, "
+        f"{m['large']['views']} views {m['large']['peak_kib'] / 1024:.0f} MiB, ratio {m['ratio']:.3f} "
+        f"(target <= 1.10: memory does not grow with the number of views)"
+    )
 
 
 if __name__ == "__main__":

@@ -72,15 +72,27 @@ def floor_view(v, depths, Ks, cams, nbrs, ws) -> None:
     for n in nbrs[v]:
         G, q, _ = _relative_homography(Ks[v], cams[v], Ks[n], cams[n])
         _remap_coords(depths[v], G, q, ws)
-        cv2.remap(depths[n], ws.map_x, ws.map_y, cv2.INTER_LINEAR,
-                  borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+        cv2.remap(
+            depths[n],
+            ws.map_x,
+            ws.map_y,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=float("nan"),
+        )
 
 
 def remap_view(v, depths, maps, nbrs) -> None:
     for j, n in enumerate(nbrs[v]):
         mx, my = maps[j]
-        cv2.remap(depths[n], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                  borderValue=float("nan"))
+        cv2.remap(
+            depths[n],
+            mx,
+            my,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=float("nan"),
+        )
 
 
 def full_view(v, depths, Ks, cams, nbrs) -> None:
@@ -108,8 +120,10 @@ def bench_time(n_views, width, height, k, repeat) -> None:
     t0 = time.perf_counter()
     depths = [analytic_depth(Ks[i], cams[i], width, height) for i in range(n_views)]
     nbrs = view_neighbours(cams, k)
-    print(f"scene: {n_views} views {width}x{height}, {k} neighbours, "
-          f"{n_views * k} warps (built in {time.perf_counter() - t0:.1f} s)")
+    print(
+        f"scene: {n_views} views {width}x{height}, {k} neighbours, "
+        f"{n_views * k} warps (built in {time.perf_counter() - t0:.1f} s)"
+    )
     # Per view, the floor, cv2.remap alone and the full score run back to back,
     # best of --repeat each: the machine's load hits all three alike.
     ws = _Workspace(height, width)
@@ -126,27 +140,50 @@ def bench_time(n_views, width, height, k, repeat) -> None:
             best[1] = min(best[1], timed(remap_view, v, depths, maps, nbrs))
             best[2] = min(best[2], timed(full_view, v, depths, Ks, cams, nbrs))
         t_floor, t_remap, t_full = t_floor + best[0], t_remap + best[1], t_full + best[2]
-    print(f"floor (coords + cv2.remap per pair): {t_floor:7.3f} s  ({1e3 * t_floor / (n_views * k):.1f} ms/warp)")
-    print(f"cv2.remap alone (coords given):      {t_remap:7.3f} s  ({1e3 * t_remap / (n_views * k):.1f} ms/warp)")
-    print(f"consistency_confidence, all views:   {t_full:7.3f} s  ({1e3 * t_full / n_views:.1f} ms/view)")
+    print(
+        f"floor (coords + cv2.remap per pair): {t_floor:7.3f} s  ({1e3 * t_floor / (n_views * k):.1f} ms/warp)"
+    )
+    print(
+        f"cv2.remap alone (coords given):      {t_remap:7.3f} s  ({1e3 * t_remap / (n_views * k):.1f} ms/warp)"
+    )
+    print(
+        f"consistency_confidence, all views:   {t_full:7.3f} s  ({1e3 * t_full / n_views:.1f} ms/view)"
+    )
     print(f"ratio full / floor:       {t_full / t_floor:5.2f}  (target <= 3)")
     print(f"ratio full / remap alone: {t_full / t_remap:5.2f}  (for reference)")
 
 
 ATTRS = {
-    "model": "bench-mono", "kind": "monocular", "weights": None, "runtime": {}, "preprocess": {},
-    "options": {}, "outputs": {}, "depth": {"kind": "relative", "units": "scene", "aligned": "sparse"},
-    "normal": {"frame": "opencv_camera", "source": "depth"}, "confidence": {"normalization": "none"},
+    "model": "bench-mono",
+    "kind": "monocular",
+    "weights": None,
+    "runtime": {},
+    "preprocess": {},
+    "options": {},
+    "outputs": {},
+    "depth": {"kind": "relative", "units": "scene", "aligned": "sparse"},
+    "normal": {"frame": "opencv_camera", "source": "depth"},
+    "confidence": {"normalization": "none"},
 }
 
 
 def make_cache(root: Path, n_views, width, height) -> Path:
     Ks, cams = ring(n_views, width, height)
-    views = [View(name=f"{i:04d}.png", image_path=root / f"{i:04d}.png", size=(width, height), K=Ks[i],
-                  cam_from_world=cams[i]) for i in range(n_views)]
+    views = [
+        View(
+            name=f"{i:04d}.png",
+            image_path=root / f"{i:04d}.png",
+            size=(width, height),
+            K=Ks[i],
+            cam_from_world=cams[i],
+        )
+        for i in range(n_views)
+    ]
     path = root / f"ring{n_views}.zarr"
-    with CacheWriter(path, Scene(id=f"bench/ring{n_views}", layout="colmap", root=root, image_dir=root,
-                                 views=views)) as cw:
+    with CacheWriter(
+        path,
+        Scene(id=f"bench/ring{n_views}", layout="colmap", root=root, image_dir=root, views=views),
+    ) as cw:
         pw = cw.prior("mono", ATTRS)
         for i in range(n_views):
             d = analytic_depth(Ks[i], cams[i], width, height)
@@ -169,8 +206,10 @@ def bench_memory(width, height, k) -> None:
             _, peak = tracemalloc.get_traced_memory()
             tracemalloc.stop()
             peaks[n] = peak
-            print(f"cache {n:2d} views {width}x{height}: peak traced {peak / 2**20:6.1f} MiB "
-                  f"({peak / (width * height * 4):.1f} depth maps), {elapsed:.1f} s")
+            print(
+                f"cache {n:2d} views {width}x{height}: peak traced {peak / 2**20:6.1f} MiB "
+                f"({peak / (width * height * 4):.1f} depth maps), {elapsed:.1f} s"
+            )
     print(f"ratio peak 50 / 10 views: {peaks[50] / peaks[10]:5.2f}  (target ~1: does not grow)")
 
 

@@ -39,9 +39,16 @@ from priorbake.scene.types import Scene, View  # noqa: E402
 
 W, H = 1600, 1200
 ATTRS = {
-    "model": "bench", "kind": "multiview", "weights": None, "runtime": {}, "preprocess": {},
-    "options": {}, "outputs": {}, "depth": {"kind": "relative", "units": "scene", "aligned": "sparse"},
-    "normal": {"frame": "opencv_camera", "source": "depth"}, "confidence": {"normalization": "minmax"},
+    "model": "bench",
+    "kind": "multiview",
+    "weights": None,
+    "runtime": {},
+    "preprocess": {},
+    "options": {},
+    "outputs": {},
+    "depth": {"kind": "relative", "units": "scene", "aligned": "sparse"},
+    "normal": {"frame": "opencv_camera", "source": "depth"},
+    "confidence": {"normalization": "minmax"},
 }
 
 
@@ -50,9 +57,13 @@ def maps(i: int, K: np.ndarray):
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
     phase = i * 0.37
     depth = 2.0 + 0.4 * np.sin(xx / 310 + phase) * np.cos(yy / 270) + 0.0002 * xx
-    inside = (np.hypot(xx - W / 2, yy - H / 2) < 0.45 * W)
-    depth = np.where(inside, depth * (1 + 2e-4 * rng.standard_normal((H, W))), np.nan).astype(np.float32)
-    conf = np.where(inside, 1 / (1 + np.exp(-np.sin(xx / 90 + phase) - np.cos(yy / 120))), 0).astype(np.float32)
+    inside = np.hypot(xx - W / 2, yy - H / 2) < 0.45 * W
+    depth = np.where(inside, depth * (1 + 2e-4 * rng.standard_normal((H, W))), np.nan).astype(
+        np.float32
+    )
+    conf = np.where(
+        inside, 1 / (1 + np.exp(-np.sin(xx / 90 + phase) - np.cos(yy / 120))), 0
+    ).astype(np.float32)
     normal = normals_from_depth(depth, K)
     return depth, conf, normal
 
@@ -79,15 +90,23 @@ def build(tmp: Path, n: int) -> tuple[Path, Path]:
         img.write_bytes(b"0")
         cfw = np.hstack([np.eye(3), [[0.1 * i], [0], [0]]])
         views.append(View(name=img.name, image_path=img, size=(W, H), K=K, cam_from_world=cfw))
-    scene = Scene(id="bench/reader", layout="colmap", root=tmp, image_dir=tmp / "images", views=views)
+    scene = Scene(
+        id="bench/reader", layout="colmap", root=tmp, image_dir=tmp / "images", views=views
+    )
     cache, npy = tmp / "cache.zarr", tmp / "npy"
     npy.mkdir()
     with CacheWriter(cache, scene) as cw:
         pw = cw.prior("bench", ATTRS, has_confidence=True)
         for i in range(n):
             depth, conf, normal = maps(i, K)
-            pw.write_view(i, depth=depth, depth_model=None, confidence=conf, normal=normal,
-                          alignment=(1.0, 0.0, 0.0))
+            pw.write_view(
+                i,
+                depth=depth,
+                depth_model=None,
+                confidence=conf,
+                normal=normal,
+                alignment=(1.0, 0.0, 0.0),
+            )
             np.save(npy / f"{i:04d}_depth.npy", depth)
             np.save(npy / f"{i:04d}_conf.npy", conf)
             np.save(npy / f"{i:04d}_normal.npy", normal)
@@ -140,25 +159,42 @@ def main() -> None:
         cache_bytes = sum(os.path.getsize(f) for f in cache_files if "/priors/bench/" in f)
         npy_bytes = sum(os.path.getsize(f) for f in npy_files)
         assert read_cache(cache, n) == read_npy(npy, n)
-        results = {k: [] for k in ("npy cold", "cache cold", "bulk cold", "stored cold",
-                                   "npy warm", "cache warm", "bulk warm", "stored warm")}
+        results = {
+            k: []
+            for k in (
+                "npy cold",
+                "cache cold",
+                "bulk cold",
+                "stored cold",
+                "npy warm",
+                "cache warm",
+                "bulk warm",
+                "stored warm",
+            )
+        }
         for _ in range(args.repeats):
             results["npy cold"].append(timed(read_npy, npy, n, cold_files=npy_files))
             results["cache cold"].append(timed(read_cache, cache, n, cold_files=cache_files))
             results["bulk cold"].append(timed(read_cache_bulk, cache, n, cold_files=cache_files))
-            results["stored cold"].append(timed(read_cache_bulk, cache, n, None, cold_files=cache_files))
+            results["stored cold"].append(
+                timed(read_cache_bulk, cache, n, None, cold_files=cache_files)
+            )
             results["npy warm"].append(timed(read_npy, npy, n))
             results["cache warm"].append(timed(read_cache, cache, n))
             results["bulk warm"].append(timed(read_cache_bulk, cache, n))
             results["stored warm"].append(timed(read_cache_bulk, cache, n, None))
     med = {k: statistics.median(v) for k, v in results.items()}
     print(f"{n} views {W}x{H}: depth + confidence + normals, median of {args.repeats}")
-    print(f"bytes: cache {cache_bytes / 2**20:.0f} MiB, npy {npy_bytes / 2**20:.0f} MiB, ratio {cache_bytes / npy_bytes:.3f} (target <= 0.55)")
+    print(
+        f"bytes: cache {cache_bytes / 2**20:.0f} MiB, npy {npy_bytes / 2**20:.0f} MiB, ratio {cache_bytes / npy_bytes:.3f} (target <= 0.55)"
+    )
     for mode in ("cold", "warm"):
         base = med[f"npy {mode}"]
-        print(f"{mode}: npy {base:.2f} s | cache prior[i] {med[f'cache {mode}']:.2f} s (ratio {med[f'cache {mode}'] / base:.2f}) "
-              f"| prior.load() {med[f'bulk {mode}']:.2f} s (ratio {med[f'bulk {mode}'] / base:.2f}) "
-              f"| prior.load(dtype=None) {med[f'stored {mode}']:.2f} s (ratio {med[f'stored {mode}'] / base:.2f}) (target <= 1.0)")
+        print(
+            f"{mode}: npy {base:.2f} s | cache prior[i] {med[f'cache {mode}']:.2f} s (ratio {med[f'cache {mode}'] / base:.2f}) "
+            f"| prior.load() {med[f'bulk {mode}']:.2f} s (ratio {med[f'bulk {mode}'] / base:.2f}) "
+            f"| prior.load(dtype=None) {med[f'stored {mode}']:.2f} s (ratio {med[f'stored {mode}'] / base:.2f}) (target <= 1.0)"
+        )
 
 
 if __name__ == "__main__":

@@ -30,14 +30,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout
 
-from priorbake.bake.pipeline import bake  # noqa: E402
-from priorbake.models.vggt.model import VGGTModel  # noqa: E402
-from priorbake.scene import load_scene  # noqa: E402
 from tests.scenes import write_colmap_scene  # noqa: E402
 from tests.vggt_builders import vggt_model  # noqa: E402
 
+from priorbake.bake.pipeline import bake  # noqa: E402
+from priorbake.models.vggt.model import VGGTModel  # noqa: E402
+from priorbake.scene import load_scene  # noqa: E402
 
-def overhead(tmp: Path, views: int, size: tuple[int, int], max_frames: int, layers: int, channels: int) -> dict:
+
+def overhead(
+    tmp: Path, views: int, size: tuple[int, int], max_frames: int, layers: int, channels: int
+) -> dict:
     write_colmap_scene(tmp / "scene", n_views=views, size=size, n_points=20 * views)
     weights = tmp / "vggt.onnx"
     vggt_model(weights, work_layers=layers, work_channels=channels)
@@ -48,9 +51,15 @@ def overhead(tmp: Path, views: int, size: tuple[int, int], max_frames: int, laye
     summary = bake(scene, model, tmp / "cache.zarr")
     wall = time.perf_counter() - started
     assert summary.written == views and not summary.failed, summary
-    return {"views": views, "passes": passes, "wall_s": wall, "session_run_s": summary.seconds_in_model,
-            "per_pass_s": summary.seconds_in_model / passes, "ratio": wall / summary.seconds_in_model,
-            "methods": summary.methods}
+    return {
+        "views": views,
+        "passes": passes,
+        "wall_s": wall,
+        "session_run_s": summary.seconds_in_model,
+        "per_pass_s": summary.seconds_in_model / passes,
+        "ratio": wall / summary.seconds_in_model,
+        "methods": summary.methods,
+    }
 
 
 _CHILD = """
@@ -91,8 +100,12 @@ def memory(tmp: Path, small: int, large: int, size: tuple[int, int], max_frames:
         # (V x P observations), which is not what this measures.
         write_colmap_scene(tmp / f"scene{n}", n_views=n, size=size, n_points=400)
     a, b = peak_child(small, tmp, max_frames), peak_child(large, tmp, max_frames)
-    return {"small": a, "large": b, "ratio": b["peak_kib"] / a["peak_kib"],
-            "ratio_above_base": (b["peak_kib"] - b["base_kib"]) / max(1, a["peak_kib"] - a["base_kib"])}
+    return {
+        "small": a,
+        "large": b,
+        "ratio": b["peak_kib"] / a["peak_kib"],
+        "ratio_above_base": (b["peak_kib"] - b["base_kib"]) / max(1, a["peak_kib"] - a["base_kib"]),
+    }
 
 
 def main() -> None:
@@ -114,10 +127,12 @@ def main() -> None:
     if not args.skip_overhead:
         with tempfile.TemporaryDirectory() as tmp:
             o = overhead(Path(tmp), args.views, size, args.max_frames, args.layers, args.channels)
-        print(f"vggt bake overhead: {o['views']} views {size[0]}x{size[1]}, {o['passes']} passes of <= "
-              f"{args.max_frames} frames ({o['per_pass_s'] * 1000:.0f} ms each in session.run), wall "
-              f"{o['wall_s']:.2f} s, inside session.run {o['session_run_s']:.2f} s, ratio {o['ratio']:.3f} "
-              f"(target <= 1.10); alignment {o['methods']}")
+        print(
+            f"vggt bake overhead: {o['views']} views {size[0]}x{size[1]}, {o['passes']} passes of <= "
+            f"{args.max_frames} frames ({o['per_pass_s'] * 1000:.0f} ms each in session.run), wall "
+            f"{o['wall_s']:.2f} s, inside session.run {o['session_run_s']:.2f} s, ratio {o['ratio']:.3f} "
+            f"(target <= 1.10); alignment {o['methods']}"
+        )
     if args.skip_memory:
         return
     with tempfile.TemporaryDirectory() as tmp:
@@ -125,12 +140,14 @@ def main() -> None:
     s, b = m["small"], m["large"]
     # Windows are balanced, so 50 views run in passes of 13 frames and 500 in passes of 16:
     # the pass's frame count, which sets the peak, differs; --small 48 compares equal passes.
-    print(f"vggt bake peak RSS, --max-frames {args.max_frames}: {s['views']} views ({s['passes']} passes of "
-          f"<= {s['frames_per_pass']} frames) "
-          f"{s['peak_kib'] / 1024:.0f} MiB (+{(s['peak_kib'] - s['base_kib']) / 1024:.0f} over imports), "
-          f"{b['views']} views ({b['passes']} passes of <= {b['frames_per_pass']} frames) {b['peak_kib'] / 1024:.0f} MiB "
-          f"(+{(b['peak_kib'] - b['base_kib']) / 1024:.0f}), ratio {m['ratio']:.3f} "
-          f"(above imports {m['ratio_above_base']:.3f}; target <= 1.3)")
+    print(
+        f"vggt bake peak RSS, --max-frames {args.max_frames}: {s['views']} views ({s['passes']} passes of "
+        f"<= {s['frames_per_pass']} frames) "
+        f"{s['peak_kib'] / 1024:.0f} MiB (+{(s['peak_kib'] - s['base_kib']) / 1024:.0f} over imports), "
+        f"{b['views']} views ({b['passes']} passes of <= {b['frames_per_pass']} frames) {b['peak_kib'] / 1024:.0f} MiB "
+        f"(+{(b['peak_kib'] - b['base_kib']) / 1024:.0f}), ratio {m['ratio']:.3f} "
+        f"(above imports {m['ratio_above_base']:.3f}; target <= 1.3)"
+    )
 
 
 if __name__ == "__main__":

@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 
 from priorbake.cache.reader import open_cache
-from tests.scenes import write_colmap_scene
+from tests.support.paths import REPO as REPO_ROOT
+from tests.support.scenes import write_colmap_scene
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 
 
 @pytest.mark.skipif(shutil.which("make") is None, reason="GNU make is not installed")
@@ -20,9 +21,21 @@ def test_priors_target_bakes_in_parallel_and_skips_complete(tmp_path):
     for name in ("a", "b"):
         write_colmap_scene(tmp_path / "data" / "toy" / name, n_views=6, size=(48, 36), n_points=60)
     priorbake = str(Path(sys.executable).with_name("priorbake"))
-    args = ["make", "-C", str(REPO), "-j2", "-o", ".venv/.installed", "priors", "MODEL=planesweep",
-            "SCENES=toy/a toy/b", f"DATA_ROOT={tmp_path / 'data'}", f"CACHE_DIR={tmp_path / 'cache'}",
-            f"PRIORBAKE={priorbake}", "RUN_ARGS=--num-planes 16 --neighbours 2"]
+    args = [
+        "make",
+        "-C",
+        str(REPO),
+        "-j2",
+        "-o",
+        ".venv/.installed",
+        "priors",
+        "MODEL=planesweep",
+        "SCENES=toy/a toy/b",
+        f"DATA_ROOT={tmp_path / 'data'}",
+        f"CACHE_DIR={tmp_path / 'cache'}",
+        f"PRIORBAKE={priorbake}",
+        "RUN_ARGS=--num-planes 16 --neighbours 2",
+    ]
     first = subprocess.run(args, capture_output=True, text=True)
     assert first.returncode == 0, first.stdout + first.stderr
     for name in ("a", "b"):

@@ -94,7 +94,9 @@ def pass_similarity(
     return float(scale), float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
 
 
-def apply_scale_shift(depth_model: np.ndarray, scale: float, shift: float, depth_kind: str) -> np.ndarray:
+def apply_scale_shift(
+    depth_model: np.ndarray, scale: float, shift: float, depth_kind: str
+) -> np.ndarray:
     """Depth from a model map and its fitted affine map.
 
     Disparity is fitted in inverse depth (``1/z = scale * d + shift``), so it is
@@ -153,7 +155,9 @@ def align_to_sparse(
     depth = np.where(depth > 0, depth, np.nan).astype(np.float32)
     at_points = sample_bilinear(depth, xy[inliers])
     ok = np.isfinite(at_points)
-    rmse = float(np.sqrt(np.mean((at_points[ok] - z[inliers][ok]) ** 2))) if ok.any() else float("nan")
+    rmse = (
+        float(np.sqrt(np.mean((at_points[ok] - z[inliers][ok]) ** 2))) if ok.any() else float("nan")
+    )
     return depth, np.array([scale, shift, rmse])
 
 
@@ -214,7 +218,9 @@ def finish_view(
     depth_model = None if pred.depth_model is None else pred.depth_model.astype(np.float32)
     depth, alignment, method = None, np.full(3, np.nan), "none"
     if depth_model is not None:
-        depth, alignment, method = scene_depth(view, depth_model, depth_kind, confidence, similarity)
+        depth, alignment, method = scene_depth(
+            view, depth_model, depth_kind, confidence, similarity
+        )
     if pred.normal is not None:
         normal = orient_normals(pred.normal.astype(np.float32), view.K)
     elif method != "none":
@@ -228,7 +234,9 @@ def finish_view(
         depth=depth,
         depth_model=depth_model,
         confidence=confidence,
-        confidence_raw=None if pred.confidence_raw is None else pred.confidence_raw.astype(np.float32),
+        confidence_raw=None
+        if pred.confidence_raw is None
+        else pred.confidence_raw.astype(np.float32),
         normal=normal,
         alignment=alignment,
         method=method,

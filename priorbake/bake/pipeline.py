@@ -69,8 +69,8 @@ class BakeSummary:
 
 def scale_scene(scene: Scene, scale: float) -> Scene:
     """The scene with every view's size, K and sparse pixels scaled by ``scale``."""
-    if not scale > 0:
-        raise InputError(f"--scale must be positive, got {scale}")
+    if not 0 < scale <= 1:
+        raise InputError(f"--scale must be in (0, 1], got {scale}")
     if scale == 1.0:
         return scene
     views = []
@@ -118,7 +118,10 @@ def _load(view: View, size: tuple[int, int]) -> LoadedImage:
     rgb = cv2.resize(image.rgb, tuple(size), interpolation=cv2.INTER_AREA)
     mask = None
     if image.mask is not None:
-        mask = cv2.resize(image.mask.astype(np.uint8), tuple(size), interpolation=cv2.INTER_NEAREST) > 0
+        mask = (
+            cv2.resize(image.mask.astype(np.uint8), tuple(size), interpolation=cv2.INTER_NEAREST)
+            > 0
+        )
     return LoadedImage(rgb=np.clip(rgb, 0.0, 1.0), mask=mask)
 
 
@@ -169,8 +172,14 @@ class _ContextCheck:
 class _Writer(threading.Thread):
     """Aligns and writes finished passes behind the model."""
 
-    def __init__(self, scene: Scene, model: PriorModel, prior: PriorWriter, summary: BakeSummary,
-                 progress: Callable[[int], None] | None):
+    def __init__(
+        self,
+        scene: Scene,
+        model: PriorModel,
+        prior: PriorWriter,
+        summary: BakeSummary,
+        progress: Callable[[int], None] | None,
+    ):
         super().__init__(name="priorbake-writer", daemon=True)
         self.scene, self.model, self.prior, self.summary = scene, model, prior, summary
         self.progress = progress
@@ -193,7 +202,13 @@ class _Writer(threading.Thread):
             except BaseException as exc:  # handed to the main thread
                 self.error = exc
 
-    def _write(self, batch: Batch, result: BatchResult, masks: dict[int, np.ndarray | None], write: list[int]) -> None:
+    def _write(
+        self,
+        batch: Batch,
+        result: BatchResult,
+        masks: dict[int, np.ndarray | None],
+        write: list[int],
+    ) -> None:
         result = self.model.finish(self.scene, batch, result)
         similarity = None
         if result.cam_from_world:
@@ -211,8 +226,13 @@ class _Writer(threading.Thread):
                 self.summary.failed[view.name] = str(exc)
                 continue
             self.prior.write_view(
-                i, depth=out.depth, depth_model=out.depth_model, confidence=out.confidence,
-                confidence_raw=out.confidence_raw, normal=out.normal, alignment=out.alignment,
+                i,
+                depth=out.depth,
+                depth_model=out.depth_model,
+                confidence=out.confidence,
+                confidence_raw=out.confidence_raw,
+                normal=out.normal,
+                alignment=out.alignment,
             )
             self.summary.methods[out.method] = self.summary.methods.get(out.method, 0) + 1
             if out.method == "none" and isinstance(similarity, str):
@@ -236,8 +256,13 @@ class _Writer(threading.Thread):
             conf = None
             if pred.confidence_raw is not None:
                 conf = normalize_confidence(pred.confidence_raw.astype(np.float32), masks.get(j))
-            depth, _, method = scene_depth(self.scene.views[j], pred.depth_model.astype(np.float32),
-                                           self.model.depth_kind, conf, similarity)
+            depth, _, method = scene_depth(
+                self.scene.views[j],
+                pred.depth_model.astype(np.float32),
+                self.model.depth_kind,
+                conf,
+                similarity,
+            )
             if method != "none":
                 self.seams.context(j, depth)
 
@@ -279,19 +304,50 @@ def bake(
         # The first pass decodes while the store is opened: it is read-only work,
         # and most bakes start with it (a resumed one drops it unused).
         early = pool.submit(_decode, original, scene, model, batches[0]) if batches else None
-        return _bake(original, scene, model, batches, cache_path, summary, pool, early,
-                     force=force, scale=scale, prefetch=prefetch, progress=progress,
-                     on_start=on_start, started=started)
+        return _bake(
+            original,
+            scene,
+            model,
+            batches,
+            cache_path,
+            summary,
+            pool,
+            early,
+            force=force,
+            scale=scale,
+            prefetch=prefetch,
+            progress=progress,
+            on_start=on_start,
+            started=started,
+        )
 
 
-def _bake(original, scene, model, batches, cache_path, summary, pool, early, *, force, scale,
-          prefetch, progress, on_start, started) -> BakeSummary:
+def _bake(
+    original,
+    scene,
+    model,
+    batches,
+    cache_path,
+    summary,
+    pool,
+    early,
+    *,
+    force,
+    scale,
+    prefetch,
+    progress,
+    on_start,
+    started,
+) -> BakeSummary:
     group_name = summary.prior
     with CacheWriter(cache_path, scene, scale=scale, force=force) as cache:
         summary.notes.extend(cache.notes)
         prior = cache.prior(
-            group_name, prior_attrs(model), has_depth=model.depth_kind != "none",
-            has_confidence=model.has_confidence, force=force,
+            group_name,
+            prior_attrs(model),
+            has_depth=model.depth_kind != "none",
+            has_confidence=model.has_confidence,
+            force=force,
         )
         summary.notes.extend(n for n in cache.notes if n not in summary.notes)
         done = prior.done
@@ -303,12 +359,23 @@ def _bake(original, scene, model, batches, cache_path, summary, pool, early, *, 
         if on_start is not None:
             on_start(to_write, summary.skipped)
         writer = _Writer(scene, model, prior, summary, progress)
-        if model.depth_kind not in ("scene", "none") and any(set(b.run) - set(b.write) for b in batches):
+        if model.depth_kind not in ("scene", "none") and any(
+            set(b.run) - set(b.write) for b in batches
+        ):
             writer.seams = _ContextCheck(batches)
         writer.start()
         try:
-            _run_passes(original, scene, model, todo, writer, summary, prefetch, pool,
-                        {id(batches[0]): early} if early is not None else {})
+            _run_passes(
+                original,
+                scene,
+                model,
+                todo,
+                writer,
+                summary,
+                prefetch,
+                pool,
+                {id(batches[0]): early} if early is not None else {},
+            )
         finally:
             writer.inbox.put(None)
             writer.join()
@@ -352,7 +419,9 @@ def _run_passes(original, scene, model, todo, writer, summary, prefetch, pool, e
         fut.cancel()
 
 
-def _finish_attrs(prior: PriorWriter, model: PriorModel, summary: BakeSummary, writer: _Writer) -> None:
+def _finish_attrs(
+    prior: PriorWriter, model: PriorModel, summary: BakeSummary, writer: _Writer
+) -> None:
     attrs = prior.attrs
     methods = dict(attrs["depth"].get("alignment", {}).get("views", {}))
     for key, count in summary.methods.items():
@@ -369,7 +438,11 @@ def _finish_attrs(prior: PriorWriter, model: PriorModel, summary: BakeSummary, w
         else:
             depth["aligned"], depth["units"] = "none", "model"
         if unaligned:
-            sim = ", no predicted cameras" if model.depth_kind != "relative" else ", no usable similarity"
+            sim = (
+                ", no predicted cameras"
+                if model.depth_kind != "relative"
+                else ", no usable similarity"
+            )
             depth["note"] = f"{unaligned} views " + _NOTE_UNALIGNED.format(sim=sim)
         else:
             depth.pop("note", None)

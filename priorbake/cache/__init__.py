@@ -4,4 +4,14 @@ from priorbake.cache.layout import FORMAT, VERSION, store_path
 from priorbake.cache.reader import Cache, Prior, PriorView, open_cache
 from priorbake.cache.writer import CacheWriter, PriorWriter
 
-__all__ = ["FORMAT", "VERSION", "Cache", "CacheWriter", "Prior", "PriorView", "PriorWriter", "open_cache", "store_path"]
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "Cache",
+    "CacheWriter",
+    "Prior",
+    "PriorView",
+    "PriorWriter",
+    "open_cache",
+    "store_path",
+]

@@ -9,15 +9,13 @@ newer one with a message that names it.
 
 from __future__ import annotations
 
-import json
-from functools import cache
-from importlib import resources
 from pathlib import Path
 
 import jsonschema
 
 from priorbake import __version__
 from priorbake.errors import InputError, VersionError
+from priorbake.resources import schema
 
 __all__ = [
     "ARRAY_DTYPES",
@@ -38,7 +36,15 @@ VERSION = "1.0"
 READABLE_MAJORS = (1,)
 
 #: Per-view arrays of a prior group: dtype and trailing shape after (N, H, W).
-PRIOR_ARRAYS = ("depth", "depth_model", "confidence", "confidence_raw", "normal", "alignment", "done")
+PRIOR_ARRAYS = (
+    "depth",
+    "depth_model",
+    "confidence",
+    "confidence_raw",
+    "normal",
+    "alignment",
+    "done",
+)
 ARRAY_DTYPES = {
     "depth": "float32",
     "depth_model": "float32",
@@ -97,14 +103,8 @@ def check_version(attrs: dict, path: Path) -> tuple[int, int]:
     return major, minor
 
 
-@cache
-def _schema(name: str) -> dict:
-    text = resources.files("priorbake").joinpath("schemas", name).read_text()
-    return json.loads(text)
-
-
 def _validate(instance: dict, schema_name: str, where: str) -> None:
-    validator = jsonschema.Draft202012Validator(_schema(schema_name))
+    validator = jsonschema.Draft202012Validator(schema(schema_name))
     errors = sorted(validator.iter_errors(instance), key=lambda e: list(e.absolute_path))
     if errors:
         err = errors[0]

@@ -42,7 +42,9 @@ class Cache:
     def __init__(self, path: Path):
         self.path = Path(path)
         if not (self.path / "zarr.json").is_file():
-            raise InputError(f"{self.path}: no cache there; run `priorbake run` first or check the path")
+            raise InputError(
+                f"{self.path}: no cache there; run `priorbake run` first or check the path"
+            )
         group = open_group(self.path, "r")
         attrs = dict(group.attrs.get("priorbake", {}))
         major, minor = check_version(attrs, self.path)
@@ -73,7 +75,9 @@ class Cache:
     def prior(self, name: str) -> Prior:
         if name not in self.priors:
             have = ", ".join(self.priors) or "none"
-            raise InputError(f"{self.path}: no prior '{name}' (the cache has: {have}); bake it with `priorbake run --model {name}`")
+            raise InputError(
+                f"{self.path}: no prior '{name}' (the cache has: {have}); bake it with `priorbake run --model {name}`"
+            )
         return Prior(self, name)
 
     def index(self, key: int | str) -> int:
@@ -85,7 +89,9 @@ class Cache:
         try:
             return self.names.index(key)
         except ValueError:
-            raise KeyError(f"no view named {key!r} in {self.path} (names look like {self.names[0]!r})") from None
+            raise KeyError(
+                f"no view named {key!r} in {self.path} (names look like {self.names[0]!r})"
+            ) from None
 
     def __len__(self) -> int:
         return len(self.names)
@@ -219,9 +225,19 @@ class PriorView:
         done: whether the view was written.
     """
 
-    def __init__(self, *, index: int, name: str, size: tuple[int, int], K: np.ndarray,
-                 cam_from_world: np.ndarray, alignment: np.ndarray, done: bool,
-                 loader=None, maps: dict | None = None):
+    def __init__(
+        self,
+        *,
+        index: int,
+        name: str,
+        size: tuple[int, int],
+        K: np.ndarray,
+        cam_from_world: np.ndarray,
+        alignment: np.ndarray,
+        done: bool,
+        loader=None,
+        maps: dict | None = None,
+    ):
         self.index, self.name, self.size = index, name, tuple(size)
         self.K, self.cam_from_world = K, cam_from_world
         self.alignment, self.done = alignment, done
@@ -263,17 +279,27 @@ class PriorView:
             return None if x is None else resize_depth_edge_aware(x, size).astype(np.float32)
 
         def smooth(x):
-            return None if x is None else resize_map(x, size, interpolation="linear").astype(np.float32)
+            return (
+                None
+                if x is None
+                else resize_map(x, size, interpolation="linear").astype(np.float32)
+            )
 
         return PriorView(
-            index=self.index, name=self.name, size=size,
+            index=self.index,
+            name=self.name,
+            size=size,
             K=scale_intrinsics(self.K, self.size, size),
-            cam_from_world=self.cam_from_world, alignment=self.alignment, done=self.done,
+            cam_from_world=self.cam_from_world,
+            alignment=self.alignment,
+            done=self.done,
             maps={
                 "depth": depth_like(self.depth),
                 "depth_model": depth_like(self.depth_model),
                 "confidence": smooth(self.confidence),
                 "confidence_raw": smooth(self.confidence_raw),
-                "normal": None if self.normal is None else resize_normals(self.normal, size).astype(np.float32),
+                "normal": None
+                if self.normal is None
+                else resize_normals(self.normal, size).astype(np.float32),
             },
         )

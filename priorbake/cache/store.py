@@ -16,7 +16,15 @@ from zarr.storage import LocalStore
 
 from priorbake.errors import InputError
 
-__all__ = ["ChunkReader", "ChunkWriter", "as_float32", "compressors", "consolidate", "open_group", "read_flags"]
+__all__ = [
+    "ChunkReader",
+    "ChunkWriter",
+    "as_float32",
+    "compressors",
+    "consolidate",
+    "open_group",
+    "read_flags",
+]
 
 _SHUFFLE = {"noshuffle": Blosc.NOSHUFFLE, "shuffle": Blosc.SHUFFLE, "bitshuffle": Blosc.BITSHUFFLE}
 
@@ -47,9 +55,13 @@ def open_group(path: Path, mode: str, *, consolidated: bool | None = None) -> za
     try:
         return zarr.open_group(str(path), mode=mode, zarr_format=3, use_consolidated=consolidated)
     except FileNotFoundError:
-        raise InputError(f"{path}: no cache there; run `priorbake run` first or check the path") from None
+        raise InputError(
+            f"{path}: no cache there; run `priorbake run` first or check the path"
+        ) from None
     except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"{path}: not a readable zarr v3 store ({exc}); pass the .zarr folder that `priorbake run` wrote") from None
+        raise InputError(
+            f"{path}: not a readable zarr v3 store ({exc}); pass the .zarr folder that `priorbake run` wrote"
+        ) from None
 
 
 def consolidate(path: Path) -> None:
@@ -94,8 +106,10 @@ class _DirectChunks:
             self.dtype = np.dtype(str(array.dtype))
             self.fill = meta.fill_value
             self.codec = Blosc(
-                cname=blosc_codec.cname.value, clevel=blosc_codec.clevel,
-                shuffle=_SHUFFLE[blosc_codec.shuffle.value], blocksize=blosc_codec.blocksize,
+                cname=blosc_codec.cname.value,
+                clevel=blosc_codec.clevel,
+                shuffle=_SHUFFLE[blosc_codec.shuffle.value],
+                blocksize=blosc_codec.blocksize,
             )
 
     def path(self, index: int) -> Path:
@@ -144,7 +158,9 @@ class ChunkWriter(_DirectChunks):
             self.array[index] = data
             return
         if data.shape != self.chunk_shape:
-            raise ValueError(f"chunk of view {index}: expected shape {self.chunk_shape}, got {data.shape}")
+            raise ValueError(
+                f"chunk of view {index}: expected shape {self.chunk_shape}, got {data.shape}"
+            )
         path = self.path(index)
         path.parent.mkdir(parents=True, exist_ok=True)
         # Write then rename, so an interrupted write never leaves half a chunk.

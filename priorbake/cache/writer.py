@@ -54,7 +54,9 @@ class CacheWriter:
         force: replace a store made from another image set or scale.
     """
 
-    def __init__(self, path: str | Path, scene: Scene | None, *, scale: float = 1.0, force: bool = False):
+    def __init__(
+        self, path: str | Path, scene: Scene | None, *, scale: float = 1.0, force: bool = False
+    ):
         self.path = Path(path)
         self.scene = scene
         self.scale = float(scale)
@@ -129,7 +131,9 @@ class CacheWriter:
         K = np.stack([np.asarray(v.K, dtype=np.float64) for v in scene.views])
         cfw = np.stack([np.asarray(v.cam_from_world, dtype=np.float64) for v in scene.views])
         for name, data in (("sizes", sizes), ("K", K), ("cam_from_world", cfw)):
-            arr = cams.create_array(name, shape=data.shape, dtype=data.dtype, chunks=data.shape, overwrite=True)
+            arr = cams.create_array(
+                name, shape=data.shape, dtype=data.dtype, chunks=data.shape, overwrite=True
+            )
             arr[...] = data
         group.require_group("priors")
         self.group = group
@@ -216,7 +220,9 @@ class CacheWriter:
                     f"{self.path}: prior '{name}' was written with other {', '.join(differs)} "
                     f"({detail}); pass --force to rebake it, or --name to keep both"
                 )
-            self.notes.append(f"rebaking prior '{name}' from scratch (--force; {', '.join(differs)} changed)")
+            self.notes.append(
+                f"rebaking prior '{name}' from scratch (--force; {', '.join(differs)} changed)"
+            )
             del priors[name]
         return self._create_prior(priors, name, attrs, has_depth, has_confidence)
 
@@ -231,7 +237,14 @@ class CacheWriter:
             arrays += ["confidence", "confidence_raw"]
         arrays = sorted(arrays)
         now = _now()
-        full = {**attrs, "arrays": arrays, "status": "partial", "failed": {}, "created": now, "updated": now}
+        full = {
+            **attrs,
+            "arrays": arrays,
+            "status": "partial",
+            "failed": {},
+            "created": now,
+            "updated": now,
+        }
         validate_prior_attrs(full, self.path / "priors" / name)
         group = priors.require_group(name)
         for array in arrays:
@@ -245,7 +258,11 @@ class CacheWriter:
             else:
                 shape, chunks = (n, height, width), (1, height, width)
             group.create_array(
-                array, shape=shape, dtype=dtype, chunks=chunks, fill_value=_fill(dtype),
+                array,
+                shape=shape,
+                dtype=dtype,
+                chunks=chunks,
+                fill_value=_fill(dtype),
                 compressors=compressors(dtype),
             )
         group.attrs["priorbake_prior"] = full
@@ -258,8 +275,10 @@ class CacheWriter:
 
 def _describe_difference(old: dict, new: dict, key: str) -> str:
     if key == "weights":
+
         def sha(w):
             return (w or {}).get("sha256", "none")[:12]
+
         return f"weights sha256 {sha(old.get(key))}… in the cache, {sha(new.get(key))}… now"
     return f"{key} {old.get(key)!r} in the cache, {new.get(key)!r} now"
 
@@ -303,14 +322,19 @@ class PriorWriter:
         """
         width, height = (int(s) for s in self.sizes[index])
         maps = {
-            "depth": depth, "depth_model": depth_model, "confidence": confidence,
-            "confidence_raw": confidence_raw, "normal": normal,
+            "depth": depth,
+            "depth_model": depth_model,
+            "confidence": confidence,
+            "confidence_raw": confidence_raw,
+            "normal": normal,
         }
         for key, data in maps.items():
             if data is None:
                 continue
             if key not in self.arrays:
-                raise InputError(f"prior '{self.name}' has no '{key}' array (it has {sorted(self.arrays)})")
+                raise InputError(
+                    f"prior '{self.name}' has no '{key}' array (it has {sorted(self.arrays)})"
+                )
             data = np.asarray(data)
             expected = (height, width, 3) if key == "normal" else (height, width)
             if data.shape != expected:
@@ -318,12 +342,17 @@ class PriorWriter:
                     f"{key} of view {index} ({self.names[index]}): expected shape {expected}, got {data.shape}"
                 )
             chunks = self._chunks[key]
-            padded = np.full(chunks.chunk_shape if chunks.supported else self.group[key].shape[1:],
-                             np.nan, dtype=ARRAY_DTYPES[key])
+            padded = np.full(
+                chunks.chunk_shape if chunks.supported else self.group[key].shape[1:],
+                np.nan,
+                dtype=ARRAY_DTYPES[key],
+            )
             padded[:height, :width] = data
             chunks.write(index, padded)
         if alignment is not None:
-            self._chunks["alignment"].write(index, np.asarray(alignment, dtype=np.float64).reshape(1, 3)[0])
+            self._chunks["alignment"].write(
+                index, np.asarray(alignment, dtype=np.float64).reshape(1, 3)[0]
+            )
         if mark_done:
             self._chunks["done"].write(index, np.ones((), dtype=bool))
 

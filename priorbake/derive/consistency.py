@@ -103,7 +103,9 @@ def derived_prior_name(prior: str) -> str:
     return f"{prior}{DERIVED_SUFFIX}"
 
 
-def _parameters(neighbours, tau, occlusion, use_normals, tau_normal_deg, interpolation, depth_prior):
+def _parameters(
+    neighbours, tau, occlusion, use_normals, tau_normal_deg, interpolation, depth_prior
+):
     return {
         "method": "consistency",
         "score": "mean over neighbours with evidence of exp(-(rel_err/tau)^2); occluded = no evidence",
@@ -172,7 +174,9 @@ def iter_consistency(
     done = np.asarray(source.done, dtype=bool) & np.asarray(geometry_prior.done, dtype=bool)
     done_idx = np.flatnonzero(done)
     if len(done_idx) < 2:
-        raise InputError(f"{cache.path}: prior '{prior}' has {len(done_idx)} finished views; consistency needs 2 or more")
+        raise InputError(
+            f"{cache.path}: prior '{prior}' has {len(done_idx)} finished views; consistency needs 2 or more"
+        )
     local = view_neighbours(cache.cam_from_world[done_idx], neighbours)
     nbr_of = {int(v): done_idx[row] for v, row in zip(done_idx, local, strict=True)}
     capacity = 2 * (local.shape[1] + 1)
@@ -181,8 +185,15 @@ def iter_consistency(
     wanted = done_idx if indices is None else [int(i) for i in indices if done[int(i)]]
     for i in wanted:
         confidence, raw = consistency_confidence(
-            int(i), depths, cache.K, cache.cam_from_world, nbr_of[int(i)],
-            normals=normals, tau=tau, occlusion=occlusion, tau_normal_deg=tau_normal_deg,
+            int(i),
+            depths,
+            cache.K,
+            cache.cam_from_world,
+            nbr_of[int(i)],
+            normals=normals,
+            tau=tau,
+            occlusion=occlusion,
+            tau_normal_deg=tau_normal_deg,
             interpolation=interpolation,
         )
         yield ConsistencyResult(int(i), cache.names[int(i)], confidence, raw)
@@ -229,14 +240,20 @@ def compute_consistency(
     cache = priorbake.open_cache(cache_path)
     source = cache.prior(prior)
     target = target or derived_prior_name(prior)
-    params = _parameters(neighbours, tau, occlusion, use_normals, tau_normal_deg, interpolation, depth_prior)
+    params = _parameters(
+        neighbours, tau, occlusion, use_normals, tau_normal_deg, interpolation, depth_prior
+    )
     derived = {**params, "source": prior, "source_updated": source.attrs.get("updated")}
     summary = ConsistencySummary(source=prior, target=target, parameters=params)
     in_place = target == prior
     if in_place:
         own = (source.attrs.get("confidence") or {}).get("derived") is None
         if "confidence" not in source.arrays or own:
-            what = "its model's own confidence" if "confidence" in source.arrays else "no confidence arrays"
+            what = (
+                "its model's own confidence"
+                if "confidence" in source.arrays
+                else "no confidence arrays"
+            )
             raise InputError(
                 f"{cache.path}: prior '{prior}' has {what}; write the consistency confidence to "
                 f"'{derived_prior_name(prior)}' (the default target) instead"
@@ -247,7 +264,9 @@ def compute_consistency(
         if in_place:
             previous = (source.attrs.get("confidence") or {}).get("derived") or {}
             # Writing in place updates the group's own timestamp: not a parameter.
-            stale = sorted(k for k, v in derived.items() if k != "source_updated" and previous.get(k) != v)
+            stale = sorted(
+                k for k, v in derived.items() if k != "source_updated" and previous.get(k) != v
+            )
             if "tau" in previous and stale and not force:  # a bare marker has no parameters yet
                 raise InputError(
                     f"{cache.path}: prior '{prior}' has a consistency confidence with other "
@@ -266,8 +285,15 @@ def compute_consistency(
         summary.missing = [cache.names[i] for i in np.flatnonzero(~source_done)]
         total = len(wanted)
         results = iter_consistency(
-            cache, prior, neighbours=neighbours, tau=tau, occlusion=occlusion, use_normals=use_normals,
-            tau_normal_deg=tau_normal_deg, interpolation=interpolation, depth_prior=depth_prior,
+            cache,
+            prior,
+            neighbours=neighbours,
+            tau=tau,
+            occlusion=occlusion,
+            use_normals=use_normals,
+            tau_normal_deg=tau_normal_deg,
+            interpolation=interpolation,
+            depth_prior=depth_prior,
             indices=wanted,
         )
         for result in results:
@@ -278,7 +304,9 @@ def compute_consistency(
                 maps = {"normal": view.normal, "alignment": view.alignment}
                 if "depth" in source.arrays:
                     maps.update(depth=view.depth, depth_model=view.depth_model)
-                pw.write_view(result.index, confidence=result.confidence, confidence_raw=result.raw, **maps)
+                pw.write_view(
+                    result.index, confidence=result.confidence, confidence_raw=result.raw, **maps
+                )
             summary.written += 1
             if progress is not None:
                 progress(summary.written, total)

@@ -73,9 +73,13 @@ def _camera(name: str, K, cam_from_world) -> tuple[np.ndarray, np.ndarray]:
     if K.shape != (3, 3):
         raise ShapeError(f"{name} K: expected shape (3, 3), got {K.shape}")
     if not np.allclose(K[2], (0.0, 0.0, 1.0)):
-        raise ShapeError(f"{name} K: expected a pinhole matrix with last row (0, 0, 1), got {K[2].tolist()}")
+        raise ShapeError(
+            f"{name} K: expected a pinhole matrix with last row (0, 0, 1), got {K[2].tolist()}"
+        )
     if cam_from_world.shape != (3, 4):
-        raise ShapeError(f"{name} cam_from_world: expected shape (3, 4), got {cam_from_world.shape}")
+        raise ShapeError(
+            f"{name} cam_from_world: expected shape (3, 4), got {cam_from_world.shape}"
+        )
     return K, cam_from_world
 
 
@@ -180,7 +184,14 @@ def project_depth(ref_depth, ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_worl
 
 
 def warp_depth(
-    ref_depth, ref_K, ref_cam_from_world, nbr_depth, nbr_K, nbr_cam_from_world, *, interpolation="linear"
+    ref_depth,
+    ref_K,
+    ref_cam_from_world,
+    nbr_depth,
+    nbr_K,
+    nbr_cam_from_world,
+    *,
+    interpolation="linear",
 ):
     """The neighbour's depth gathered at each reference pixel's projection.
 
@@ -202,7 +213,9 @@ def warp_depth(
     G, q, _ = _relative_homography(ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_world, pad)
     ws = _Workspace(*depth.shape)
     _remap_coords(depth, G, q, ws)
-    sampled = cv2.remap(nbr, ws.map_x, ws.map_y, flag, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+    sampled = cv2.remap(
+        nbr, ws.map_x, ws.map_y, flag, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN
+    )
     return ws.z.copy(), sampled
 
 
@@ -210,11 +223,27 @@ def warp_depth(
 
 
 def _pair_agreement(
-    depth, ref_normal, nbr_depth, nbr_normal, G, q, R_rel, ws, acc, count, *, flag, tau, occlusion, tau_normal
+    depth,
+    ref_normal,
+    nbr_depth,
+    nbr_normal,
+    G,
+    q,
+    R_rel,
+    ws,
+    acc,
+    count,
+    *,
+    flag,
+    tau,
+    occlusion,
+    tau_normal,
 ) -> None:
     """Add one neighbour's agreement into ``acc`` and its evidence into ``count``."""
     _remap_coords(depth, G, q, ws)
-    sampled = cv2.remap(nbr_depth, ws.map_x, ws.map_y, flag, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+    sampled = cv2.remap(
+        nbr_depth, ws.map_x, ws.map_y, flag, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN
+    )
     rel = ws.tmp
     np.subtract(ws.z, sampled, out=rel)
     rel /= sampled
@@ -235,7 +264,14 @@ def _pair_agreement(
 
 def _normal_agreement(ref_normal, nbr_normal, R_rel, ws, flag, tau_normal) -> np.ndarray:
     """exp(-(angle / tau_normal)^2) between the rotated reference normal and the sampled one."""
-    sampled = cv2.remap(nbr_normal, ws.map_x, ws.map_y, flag, borderMode=cv2.BORDER_CONSTANT, borderValue=(_NAN,) * 3)
+    sampled = cv2.remap(
+        nbr_normal,
+        ws.map_x,
+        ws.map_y,
+        flag,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(_NAN,) * 3,
+    )
     rotated = ref_normal @ R_rel.T.astype(np.float32)
     dot = np.einsum("hwc,hwc->hw", rotated, sampled)
     norm = np.linalg.norm(sampled, axis=-1) * np.linalg.norm(rotated, axis=-1)
@@ -299,7 +335,9 @@ def consistency_score(
     if use_normals:
         ref_normal = np.asarray(ref_normal, dtype=np.float32)
         if ref_normal.shape != depth.shape + (3,):
-            raise ShapeError(f"ref_normal: expected shape {depth.shape + (3,)}, got {ref_normal.shape}")
+            raise ShapeError(
+                f"ref_normal: expected shape {depth.shape + (3,)}, got {ref_normal.shape}"
+            )
         if nbr_normals is None or len(nbr_normals) != k:
             got = None if nbr_normals is None else len(nbr_normals)
             raise ShapeError(f"nbr_normals: expected {k} normal maps with ref_normal, got {got}")
@@ -322,8 +360,20 @@ def consistency_score(
             nbr_normal, _ = _pad_for(flag, nbr_normal)
         G, q, R_rel = _relative_homography(ref_K, ref_cam_from_world, nbr_K, nbr_cfw, pad)
         _pair_agreement(
-            depth, ref_normal, nbr_depth, nbr_normal, G, q, R_rel, ws, acc, count,
-            flag=flag, tau=tau, occlusion=occlusion, tau_normal=tau_normal,
+            depth,
+            ref_normal,
+            nbr_depth,
+            nbr_normal,
+            G,
+            q,
+            R_rel,
+            ws,
+            acc,
+            count,
+            flag=flag,
+            tau=tau,
+            occlusion=occlusion,
+            tau_normal=tau_normal,
         )
     np.maximum(count, 1.0, out=count)
     acc /= count
@@ -372,7 +422,9 @@ def consistency_confidence(
     if Ks.ndim != 3 or Ks.shape[1:] != (3, 3):
         raise ShapeError(f"Ks: expected shape (V, 3, 3), got {Ks.shape}")
     if cam_from_world.shape != (Ks.shape[0], 3, 4):
-        raise ShapeError(f"cam_from_world: expected shape ({Ks.shape[0]}, 3, 4), got {cam_from_world.shape}")
+        raise ShapeError(
+            f"cam_from_world: expected shape ({Ks.shape[0]}, 3, 4), got {cam_from_world.shape}"
+        )
     neighbours = np.asarray(neighbours, dtype=np.int64)
     if neighbours.ndim == 2:
         neighbours = neighbours[ref_index]
@@ -380,10 +432,17 @@ def consistency_confidence(
         raise ShapeError(f"neighbours: expected shape (k,) or (V, k), got {neighbours.shape}")
     nbrs = [int(n) for n in neighbours if int(n) != ref_index]
     raw = consistency_score(
-        depths[ref_index], Ks[ref_index], cam_from_world[ref_index],
-        [depths[n] for n in nbrs], Ks[nbrs], cam_from_world[nbrs],
+        depths[ref_index],
+        Ks[ref_index],
+        cam_from_world[ref_index],
+        [depths[n] for n in nbrs],
+        Ks[nbrs],
+        cam_from_world[nbrs],
         ref_normal=None if normals is None else normals[ref_index],
         nbr_normals=None if normals is None else [normals[n] for n in nbrs],
-        tau=tau, occlusion=occlusion, tau_normal_deg=tau_normal_deg, interpolation=interpolation,
+        tau=tau,
+        occlusion=occlusion,
+        tau_normal_deg=tau_normal_deg,
+        interpolation=interpolation,
     )
     return _normalise(raw), raw

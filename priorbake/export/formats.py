@@ -57,10 +57,18 @@ import numpy as np
 
 from priorbake.errors import InputError
 
-__all__ = ["FORMATS", "ExportResult", "encode_normals_png", "export_cache", "opengl_from_cam_from_world"]
+__all__ = [
+    "FORMATS",
+    "ExportResult",
+    "encode_normals_png",
+    "export_cache",
+    "opengl_from_cam_from_world",
+]
 
 FORMATS = ("cmgs", "nerfstudio", "npy")
-TORCH_MISSING = "the cmgs export needs torch: pip install 'priorbake[torch]' (or torch==2.13.0 here)"
+TORCH_MISSING = (
+    "the cmgs export needs torch: pip install 'priorbake[torch]' (or torch==2.13.0 here)"
+)
 _IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".JPG", ".PNG", ".JPEG")
 _BLENDER_LAYOUTS = ("blender", "nerf_synthetic", "shiny_blender")
 
@@ -246,7 +254,9 @@ def export_cache(
     confidence = _confidence_kind(source)
     done = np.flatnonzero(np.asarray(source.done, dtype=bool))
     if len(done) == 0:
-        raise InputError(f"{cache.path}: prior '{prior}' has no finished views to export; run `priorbake run` first")
+        raise InputError(
+            f"{cache.path}: prior '{prior}' has no finished views to export; run `priorbake run` first"
+        )
     stems = _stems(cache.names, done)
     metadata = {
         "format": fmt,
@@ -262,22 +272,32 @@ def export_cache(
     }
     if fmt == "cmgs":
         if depth_source is None:
-            raise InputError(f"{cache.path}: prior '{prior}' has no depth; the cmgs export needs depth and confidence")
+            raise InputError(
+                f"{cache.path}: prior '{prior}' has no depth; the cmgs export needs depth and confidence"
+            )
         if confidence is None:
             metadata["confidence"] = "ones"
-            metadata["notes"].append("no confidence in the prior: written as 1 where depth is valid")
+            metadata["notes"].append(
+                "no confidence in the prior: written as 1 where depth is valid"
+            )
         plan = _plan_cmgs(torch, source, stems, out_dir, blender, split, depth_source)
     elif fmt == "nerfstudio":
         if depth_units == "model":
             metadata["notes"].append("depth is the model's raw output, not scene units")
-        metadata["notes"].append("train with depth-unit-scale-factor 1.0: depths are in scene units, 0 = none")
-        plan = _plan_nerfstudio(cache, source, stems, out_dir, scene_root, blender, split, depth_source)
+        metadata["notes"].append(
+            "train with depth-unit-scale-factor 1.0: depths are in scene units, 0 = none"
+        )
+        plan = _plan_nerfstudio(
+            cache, source, stems, out_dir, scene_root, blender, split, depth_source
+        )
     else:
         plan = _plan_npy(cache, source, stems, out_dir, depth_source, metadata)
     return ExportResult(_run(plan, overwrite), metadata)
 
 
-def _run(plan: list[tuple[Path, Callable[[], Callable[[Path], None]]]], overwrite: bool) -> list[Path]:
+def _run(
+    plan: list[tuple[Path, Callable[[], Callable[[Path], None]]]], overwrite: bool
+) -> list[Path]:
     """Check every target, then write them; ``plan`` holds (path, make_writer) pairs."""
     paths = [p for p, _ in plan]
     if len(set(paths)) != len(paths):
@@ -285,7 +305,9 @@ def _run(plan: list[tuple[Path, Callable[[], Callable[[Path], None]]]], overwrit
     if not overwrite:
         for path in paths:
             if path.exists():
-                raise InputError(f"{path}: already exists; pass --overwrite to replace it, or another --out")
+                raise InputError(
+                    f"{path}: already exists; pass --overwrite to replace it, or another --out"
+                )
     written = []
     for path, make in plan:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -323,7 +345,11 @@ def _plan_cmgs(torch, source, stems, out_dir, blender, split, depth_source):
         view = views(i)
         raw_depth = getattr(view, depth_source)
         valid = np.isfinite(raw_depth)
-        conf = np.ones(raw_depth.shape, np.float32) if view.confidence is None else _nan_to_zero(view.confidence)
+        conf = (
+            np.ones(raw_depth.shape, np.float32)
+            if view.confidence is None
+            else _nan_to_zero(view.confidence)
+        )
         conf[~valid] = 0.0
         return conf[None]
 
@@ -340,15 +366,21 @@ def _relpath(path: Path, start: Path) -> str:
 
 def _intrinsics_fields(K: np.ndarray, size) -> dict:
     return {
-        "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
-        "w": int(size[0]), "h": int(size[1]),
+        "fl_x": float(K[0, 0]),
+        "fl_y": float(K[1, 1]),
+        "cx": float(K[0, 2]),
+        "cy": float(K[1, 2]),
+        "w": int(size[0]),
+        "h": int(size[1]),
     }
 
 
 def _blender_frames(scene_root: Path, split: str, names: list[str], stems: dict[int, str]):
     source = scene_root / f"transforms_{split}.json"
     if not source.is_file():
-        raise InputError(f"{source}: not found; pass --scene-root (the Blender scene folder) or --split")
+        raise InputError(
+            f"{source}: not found; pass --scene-root (the Blender scene folder) or --split"
+        )
     try:
         meta = json.loads(source.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -357,7 +389,9 @@ def _blender_frames(scene_root: Path, split: str, names: list[str], stems: dict[
     matched = []
     for frame in meta.get("frames", []):
         candidate = scene_root / str(frame.get("file_path", ""))
-        options = [candidate] + [candidate.parent / (candidate.name + ext) for ext in _IMAGE_EXTENSIONS]
+        options = [candidate] + [
+            candidate.parent / (candidate.name + ext) for ext in _IMAGE_EXTENSIONS
+        ]
         image = next((p for p in options if p.is_file()), None)
         if image is None:
             continue
@@ -374,7 +408,9 @@ def _plan_nerfstudio(cache, source, stems, out_dir, scene_root, blender, split, 
     if blender:
         meta, matched, json_source = _blender_frames(scene_root, split, cache.names, stems)
         if not matched:
-            raise InputError(f"{json_source}: none of its frames are views of the cache; pass the right --scene-root or --split")
+            raise InputError(
+                f"{json_source}: none of its frames are views of the cache; pass the right --scene-root or --split"
+            )
         meta = json.loads(json.dumps(meta))
         frames = []
         for frame, image, i in matched:
@@ -403,11 +439,20 @@ def _plan_nerfstudio(cache, source, stems, out_dir, scene_root, blender, split, 
         if depth_source is not None:
             path = out_dir / "depths" / f"{stem}.npy"
             frame["depth_file_path"] = f"depths/{stem}.npy"
-            plan.append((path, lambda i=i: _save_npy(_nan_to_zero(getattr(views(i), depth_source)))))
+            plan.append(
+                (path, lambda i=i: _save_npy(_nan_to_zero(getattr(views(i), depth_source))))
+            )
         if "normal" in source.arrays:
-            plan.append((out_dir / "normals_from_pretrain" / f"{stem}.png", lambda i=i: _save_png(views(i).normal)))
+            plan.append(
+                (
+                    out_dir / "normals_from_pretrain" / f"{stem}.png",
+                    lambda i=i: _save_png(views(i).normal),
+                )
+            )
         meta["frames"].append(frame)
-    plan.append((out_dir / "transforms.json", lambda: _save_text(json.dumps(meta, indent=2) + "\n")))
+    plan.append(
+        (out_dir / "transforms.json", lambda: _save_text(json.dumps(meta, indent=2) + "\n"))
+    )
     return plan
 
 
@@ -419,20 +464,24 @@ def _plan_npy(cache, source, stems, out_dir, depth_source, metadata):
         files = {}
         if depth_source is not None:
             files["depth"] = f"depth/{stem}.npy"
-            plan.append((out_dir / files["depth"], lambda i=i: _save_npy(getattr(views(i), depth_source))))
+            plan.append(
+                (out_dir / files["depth"], lambda i=i: _save_npy(getattr(views(i), depth_source)))
+            )
         if "confidence" in source.arrays:
             files["confidence"] = f"confidence/{stem}.npy"
             plan.append((out_dir / files["confidence"], lambda i=i: _save_npy(views(i).confidence)))
         if "normal" in source.arrays:
             files["normal"] = f"normal/{stem}.npy"
             plan.append((out_dir / files["normal"], lambda i=i: _save_npy(views(i).normal)))
-        records.append({
-            "name": cache.names[i],
-            "size": [int(s) for s in cache.sizes[i]],
-            "K": cache.K[i].tolist(),
-            "cam_from_world": cache.cam_from_world[i].tolist(),
-            "files": files,
-        })
+        records.append(
+            {
+                "name": cache.names[i],
+                "size": [int(s) for s in cache.sizes[i]],
+                "K": cache.K[i].tolist(),
+                "cam_from_world": cache.cam_from_world[i].tolist(),
+                "files": files,
+            }
+        )
     doc = {
         "prior": metadata["prior"],
         "model": metadata["model"],

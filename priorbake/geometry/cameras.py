@@ -13,7 +13,16 @@ import numpy as np
 from priorbake.checks import as_K, as_size, require_float, require_shape
 from priorbake.errors import InputError
 
-__all__ = ["backproject", "camera_centers", "look_at", "pixel_rays", "project", "relative_pose", "separable_rays", "view_neighbours"]
+__all__ = [
+    "backproject",
+    "camera_centers",
+    "look_at",
+    "pixel_rays",
+    "project",
+    "relative_pose",
+    "separable_rays",
+    "view_neighbours",
+]
 
 
 def camera_centers(cam_from_world: np.ndarray) -> np.ndarray:
@@ -56,7 +65,9 @@ def look_at(centre, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return np.concatenate([R, (-R @ centre)[:, None]], axis=1)
 
 
-def relative_pose(src_cam_from_world: np.ndarray, dst_cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def relative_pose(
+    src_cam_from_world: np.ndarray, dst_cam_from_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """``dst_from_src``: the rigid map from one camera's frame to another's.
 
     Args:
@@ -103,8 +114,6 @@ def view_neighbours(cam_from_world: np.ndarray, k: int) -> np.ndarray:
     np.fill_diagonal(score, np.inf)
     order = np.lexsort((np.broadcast_to(np.arange(n_views), score.shape), score), axis=1)
     return order[:, :k].astype(np.int64)
-
-
 
 
 def separable_rays(K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray] | None:
@@ -163,8 +172,6 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return pixel_rays(K, (w, h)) * depth.astype(np.float64)[..., None]
 
 
-
-
 def project(
     points_world: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -190,5 +197,3 @@ def project(
         xy = uvw[:, :2] / uvw[:, 2:3]
         xy[~(z > 0)] = np.nan
     return xy, z
-
-

@@ -47,5 +47,3 @@ def normalize_confidence(conf: np.ndarray, mask: np.ndarray | None = None) -> np
     else:
         out[valid] = 1.0
     return np.clip(out, 0.0, 1.0)
-
-

@@ -151,8 +151,6 @@ def robust_fit_scale_shift(
     return float(s), float(t), rmse, inliers
 
 
-
-
 def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Least-squares similarity ``dst ~ scale * R @ src + t`` (Umeyama 1991).
 

@@ -85,5 +85,3 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         out[1:-1, 1:-1, 1] = ny * sign
         out[1:-1, 1:-1, 2] = nz * sign
     return out
-
-

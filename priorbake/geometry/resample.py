@@ -12,7 +12,13 @@ import numpy as np
 from priorbake.checks import as_K, as_size, require_float, require_shape
 from priorbake.errors import InputError
 
-__all__ = ["resize_depth_edge_aware", "resize_map", "resize_normals", "sample_bilinear", "scale_intrinsics"]
+__all__ = [
+    "resize_depth_edge_aware",
+    "resize_map",
+    "resize_normals",
+    "sample_bilinear",
+    "scale_intrinsics",
+]
 
 
 _CV2_INTERPOLATION = {

@@ -23,13 +23,17 @@ from priorbake.errors import InputError, ShapeError
 __all__ = [
     "DEVICES",
     "OnnxModel",
+    "RUNTIME_DISTRIBUTIONS",
     "TensorInfo",
     "TensorSpec",
     "check_contract",
     "describe_tensors",
     "external_data_files",
+    "import_onnxruntime",
+    "installed_runtimes",
     "open_session",
     "providers_for",
+    "runtime_summary",
     "weights_info",
 ]
 
@@ -106,6 +110,57 @@ def describe_tensors(tensors: dict[str, TensorInfo]) -> str:
     return ", ".join(t.describe() for t in tensors.values()) or "none"
 
 
+#: The distributions that provide the ``onnxruntime`` module; exactly one should be installed.
+RUNTIME_DISTRIBUTIONS = ("onnxruntime", "onnxruntime-gpu")
+
+
+def installed_runtimes() -> list[tuple[str, str]]:
+    """(distribution, version) of each installed onnxruntime distribution."""
+    from importlib import metadata
+
+    found = []
+    for dist in RUNTIME_DISTRIBUTIONS:
+        try:
+            found.append((dist, metadata.version(dist)))
+        except metadata.PackageNotFoundError:
+            continue
+    return found
+
+
+def import_onnxruntime():
+    """The ``onnxruntime`` module, or an :class:`InputError` that says how to install one."""
+    try:
+        import onnxruntime
+    except ImportError:
+        raise InputError(
+            "onnxruntime is not installed: pip install 'priorbake[cpu]' (or 'priorbake[gpu]' "
+            "for CUDA); plane sweep runs without it"
+        ) from None
+    return onnxruntime
+
+
+def runtime_summary() -> str:
+    """One line: which onnxruntime distribution is active and its providers.
+
+    Both distributions installed side by side share one module, so which one
+    answers depends on install order; the line says so and how to fix it.
+    """
+    dists = installed_runtimes()
+    if not dists:
+        return "onnxruntime: not installed (pip install 'priorbake[cpu]' or 'priorbake[gpu]')"
+    ort = import_onnxruntime()
+    line = (
+        f"onnxruntime {ort.__version__} ({', '.join(f'{d} {v}' for d, v in dists)}): "
+        f"providers {', '.join(ort.get_available_providers())}"
+    )
+    if len(dists) > 1:
+        line += (
+            "; both distributions are installed and share one module: keep one "
+            "(pip uninstall -y onnxruntime onnxruntime-gpu, then install 'priorbake[gpu]')"
+        )
+    return line
+
+
 def providers_for(device: str) -> list[str]:
     """Execution providers to request for ``--device``, best first.
 
@@ -113,8 +168,7 @@ def providers_for(device: str) -> list[str]:
     when asked for by name). An unknown device is an :class:`InputError`.
     """
     if device == "auto":
-        import onnxruntime as ort
-
+        ort = import_onnxruntime()
         available = set(ort.get_available_providers())
         return [p for p in _AUTO_ORDER if p in available] or [_CPU]
     if device not in _DEVICE_PROVIDERS:
@@ -139,8 +193,16 @@ class OnnxModel:
         seconds_in_run: total wall time spent inside ``session.run``.
     """
 
-    def __init__(self, path: Path, session, *, device: str, requested: list[str],
-                 fallback_message: str | None, opset: int | None):
+    def __init__(
+        self,
+        path: Path,
+        session,
+        *,
+        device: str,
+        requested: list[str],
+        fallback_message: str | None,
+        opset: int | None,
+    ):
         self.path = Path(path)
         self.session = session
         self.device = device
@@ -153,8 +215,9 @@ class OnnxModel:
         self.seconds_in_run = 0.0
         self.runs = 0
 
-    def run(self, feeds: dict[str, np.ndarray],
-            output_names: list[str] | None = None) -> dict[str, np.ndarray]:
+    def run(
+        self, feeds: dict[str, np.ndarray], output_names: list[str] | None = None
+    ) -> dict[str, np.ndarray]:
         """Run the session once.
 
         Float feeds are cast to the input's dtype (a float16 model gets
@@ -195,7 +258,7 @@ class OnnxModel:
 
     def runtime_attrs(self) -> dict:
         """Provenance of the runtime: onnxruntime version, providers, opset."""
-        import onnxruntime as ort
+        ort = import_onnxruntime()
 
         return {
             "onnxruntime": ort.__version__,
@@ -216,6 +279,7 @@ def _tensor_info(arg) -> TensorInfo:
 
 # --------------------------------------------------------------------------- pre-load checks
 
+
 def _load_proto(path: Path):
     """Parse the graph without its external data; InputError if it is not ONNX."""
     import onnx
@@ -224,7 +288,9 @@ def _load_proto(path: Path):
     try:
         proto = onnx.load(str(path), load_external_data=False)
     except DecodeError as exc:
-        raise InputError(f"{path} is not an ONNX model: {exc}; pass the .onnx file with --weights") from None
+        raise InputError(
+            f"{path} is not an ONNX model: {exc}; pass the .onnx file with --weights"
+        ) from None
     except Exception as exc:  # noqa: BLE001 - anything the parser refuses is "not ONNX" to the user
         raise InputError(
             f"{path} is not an ONNX model: {type(exc).__name__}: {exc}; pass the .onnx file with --weights"
@@ -273,7 +339,7 @@ def _check_external(path: Path, refs: dict[str, int]) -> list[Path]:
         if not file.is_file():
             raise InputError(
                 f"{path.name} keeps its weights in {location}, which is missing: put {file} "
-                f"beside {path.name} (see models/README.md)"
+                f"beside {path.name} (see `priorbake models --guide`)"
             )
         size = file.stat().st_size
         if needed > size:
@@ -288,7 +354,7 @@ def _check_external(path: Path, refs: dict[str, int]) -> list[Path]:
 def _check_exists(path: Path) -> None:
     if not path.is_file():
         raise InputError(
-            f"weights not found: {path}; put the ONNX file there or pass --weights (see models/README.md)"
+            f"weights not found: {path}; put the ONNX file there or pass --weights (see `priorbake models --guide`)"
         )
 
 
@@ -342,7 +408,10 @@ def weights_info(path: str | Path) -> dict:
 
 # --------------------------------------------------------------------------- sessions
 
-def open_session(path: str | Path, device: str = "auto", *, threads: int | None = None) -> OnnxModel:
+
+def open_session(
+    path: str | Path, device: str = "auto", *, threads: int | None = None
+) -> OnnxModel:
     """Open an ONNX model for inference on ``device`` (one of :data:`DEVICES`).
 
     Checks before loading: the file exists, parses as ONNX, and its
@@ -350,7 +419,7 @@ def open_session(path: str | Path, device: str = "auto", *, threads: int | None 
     active provider is compared with the request; ``fallback_message`` says
     when they differ.
     """
-    import onnxruntime as ort
+    ort = import_onnxruntime()
 
     path = Path(path)
     requested = providers_for(device)
@@ -391,8 +460,9 @@ def open_session(path: str | Path, device: str = "auto", *, threads: int | None 
         if error:
             why += f" ({error})"
         fallback = f"{device} requested but {requested[0]} {why}: running on {active}"
-    return OnnxModel(path, session, device=device, requested=requested,
-                     fallback_message=fallback, opset=opset)
+    return OnnxModel(
+        path, session, device=device, requested=requested, fallback_message=fallback, opset=opset
+    )
 
 
 def _one_line(exc: BaseException) -> str:
@@ -402,8 +472,14 @@ def _one_line(exc: BaseException) -> str:
 
 # --------------------------------------------------------------------------- contracts
 
-def check_contract(model: OnnxModel, inputs: list[TensorSpec], outputs: list[TensorSpec],
-                   *, contract: str | None = None) -> dict[str, str]:
+
+def check_contract(
+    model: OnnxModel,
+    inputs: list[TensorSpec],
+    outputs: list[TensorSpec],
+    *,
+    contract: str | None = None,
+) -> dict[str, str]:
     """Find each role's tensor by name and check its rank and dtype.
 
     Returns role -> the name the file uses. Every failing role goes into one
@@ -412,7 +488,10 @@ def check_contract(model: OnnxModel, inputs: list[TensorSpec], outputs: list[Ten
     """
     found: dict[str, str] = {}
     problems: list[str] = []
-    for side, specs, tensors in (("input", inputs, model.inputs), ("output", outputs, model.outputs)):
+    for side, specs, tensors in (
+        ("input", inputs, model.inputs),
+        ("output", outputs, model.outputs),
+    ):
         for spec in specs:
             name = next((n for n in spec.names if n in tensors), None)
             if name is None:
@@ -438,4 +517,3 @@ def check_contract(model: OnnxModel, inputs: list[TensorSpec], outputs: list[Ten
             f"outputs: {describe_tensors(model.outputs)}"
         )
     return found
-

@@ -178,7 +178,7 @@ def make_tensor(rgb: np.ndarray, policy: InputPolicy, plan: InputPlan) -> np.nda
         rgb = cv2.resize(rgb, (cw, ch), interpolation=_CV2[policy.interpolation])
     if plan.padded:
         canvas = np.full((nh, nw, 3), policy.pad_value, np.float32)
-        canvas[y0:y0 + ch, x0:x0 + cw] = rgb
+        canvas[y0 : y0 + ch, x0 : x0 + cw] = rgb
         rgb = canvas
     if policy.channels == "bgr":
         rgb = rgb[..., ::-1]
@@ -245,5 +245,5 @@ def crop_to_view(x: np.ndarray, plan: InputPlan, view_size: tuple[int, int]) -> 
     if plan.padded:
         x = resize_linear(x, plan.net_size)
         x0, y0, cw, ch = plan.content
-        x = np.ascontiguousarray(x[y0:y0 + ch, x0:x0 + cw])
+        x = np.ascontiguousarray(x[y0 : y0 + ch, x0 : x0 + cw])
     return resize_linear(x, view_size)

@@ -23,11 +23,19 @@ class ModelInfo:
 MODELS: dict[str, ModelInfo] = {
     info.name: info
     for info in (
-        ModelInfo("vggt", "multiview", True, "VGGT multi-view depth with confidence (public ONNX export)"),
-        ModelInfo("depth-anything-v2", "monocular", True, "Depth-Anything V2, relative (disparity)"),
+        ModelInfo(
+            "vggt", "multiview", True, "VGGT multi-view depth with confidence (public ONNX export)"
+        ),
+        ModelInfo(
+            "depth-anything-v2", "monocular", True, "Depth-Anything V2, relative (disparity)"
+        ),
         ModelInfo("depth-anything-v2-metric", "monocular", True, "Depth-Anything V2, metric depth"),
-        ModelInfo("stablenormal", "monocular", True, "StableNormal turbo, normals (one ONNX graph)"),
-        ModelInfo("planesweep", "multiview", False, "plane-sweep stereo over the posed images, no weights"),
+        ModelInfo(
+            "stablenormal", "monocular", True, "StableNormal turbo, normals (one ONNX graph)"
+        ),
+        ModelInfo(
+            "planesweep", "multiview", False, "plane-sweep stereo over the posed images, no weights"
+        ),
     )
 }
 
@@ -54,7 +62,9 @@ def load_model(
     options = {k: v for k, v in (options or {}).items() if v is not None}
     if spec is None and name not in MODELS:
         known = ", ".join(sorted(MODELS))
-        raise InputError(f"--model: unknown model '{name}' (known: {known}); for another single-view model pass --spec FILE")
+        raise InputError(
+            f"--model: unknown model '{name}' (known: {known}); for another single-view model pass --spec FILE"
+        )
     if name == "planesweep" and spec is None:
         from priorbake.models.planesweep.model import PlaneSweepModel
 

@@ -38,15 +38,24 @@ def _prior_report(prior: Prior) -> dict:
         if not done[i]:
             continue
         view = prior[int(i)]
-        for data, out in ((view.depth, depth_values), (view.depth_model, model_values), (view.confidence, conf_values)):
+        for data, out in (
+            (view.depth, depth_values),
+            (view.depth_model, model_values),
+            (view.confidence, conf_values),
+        ):
             if data is not None:
                 out.append(data.ravel()[:: max(1, data.size // 20000)])
     alignment = np.asarray(prior.group["alignment"][...], dtype=np.float64)
     rmse = alignment[:, 2]
     per_view = [
-        {"name": prior.names[i], "scale": float(alignment[i, 0]), "shift": float(alignment[i, 1]),
-         "rmse": float(rmse[i])}
-        for i in range(len(prior)) if done[i]
+        {
+            "name": prior.names[i],
+            "scale": float(alignment[i, 0]),
+            "shift": float(alignment[i, 1]),
+            "rmse": float(rmse[i]),
+        }
+        for i in range(len(prior))
+        if done[i]
     ]
     finite_rmse = rmse[done & np.isfinite(rmse)]
     conf = np.concatenate(conf_values) if conf_values else np.zeros(0)
@@ -67,9 +76,14 @@ def _prior_report(prior: Prior) -> dict:
         "confidence_attrs": attrs["confidence"],
         "arrays": arrays,
         "depth_percentiles": _percentiles(np.concatenate(depth_values)) if depth_values else None,
-        "depth_model_percentiles": _percentiles(np.concatenate(model_values)) if model_values else None,
-        "confidence": None if conf.size == 0 else {
-            "mean": float(conf.mean()), "fraction_above_0.5": float((conf > 0.5).mean()),
+        "depth_model_percentiles": _percentiles(np.concatenate(model_values))
+        if model_values
+        else None,
+        "confidence": None
+        if conf.size == 0
+        else {
+            "mean": float(conf.mean()),
+            "fraction_above_0.5": float((conf > 0.5).mean()),
         },
         "alignment": {
             "aligned_views": int(finite_rmse.size),
@@ -90,16 +104,24 @@ def validate_prior(cache: Cache, prior: Prior) -> list[str]:
     width, height = int(cache.sizes[:, 0].max()), int(cache.sizes[:, 1].max())
     for name in prior.arrays:
         shape = tuple(prior.group[name].shape)
-        expected = {"normal": (n, height, width, 3), "alignment": (n, 3), "done": (n,)}.get(name, (n, height, width))
+        expected = {"normal": (n, height, width, 3), "alignment": (n, 3), "done": (n,)}.get(
+            name, (n, height, width)
+        )
         if shape != expected:
             problems.append(f"{prior.name}/{name}: shape {shape}, expected {expected}")
     done = prior.done
     if not done.all():
-        problems.append(f"{prior.name}: {int((~done).sum())} of {n} views not done (rerun `priorbake run` to finish)")
+        problems.append(
+            f"{prior.name}: {int((~done).sum())} of {n} views not done (rerun `priorbake run` to finish)"
+        )
     aligned = prior.attrs["depth"]["units"] == "scene"
     for i in np.flatnonzero(done):
         view = prior[int(i)]
-        maps = {"depth_model": view.depth_model, "normal": view.normal, "confidence": view.confidence}
+        maps = {
+            "depth_model": view.depth_model,
+            "normal": view.normal,
+            "confidence": view.confidence,
+        }
         if aligned and not np.isnan(view.alignment[0]):
             maps["depth"] = view.depth
         for key, data in maps.items():

@@ -4,9 +4,9 @@ A spec says how to feed the model (input names, channel order, value range or
 mean/std, size policy) and what each output means (disparity, relative or
 metric depth, normals in some axis frame, confidence with an activation).
 Depth-Anything V2 (relative and metric) and StableNormal are built-in specs in
-``priorbake/specs/``; a user's spec file runs the same way, with no new code.
-The format is documented in ``models/README.md`` and checked against
-``priorbake/schemas/model-spec.schema.json``.
+``priorbake/models/spec/builtin/``; a user's spec file runs the same way, with no new code.
+The format is documented in ``priorbake/models/guide.md`` (``priorbake models --guide``) and checked against
+``schemas/model-spec.schema.json``.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ from priorbake.models.preprocess import (
     take_map,
     take_vectors,
 )
+from priorbake.resources import schema
 from priorbake.scene.images import LoadedImage
 from priorbake.scene.types import Scene
 
@@ -57,7 +58,11 @@ __all__ = [
 ]
 
 #: Output kind -> the ``depth_kind`` it gives the bake loop.
-DEPTH_OUTPUT_KINDS = {"disparity": "disparity", "relative_depth": "relative", "metric_depth": "metric"}
+DEPTH_OUTPUT_KINDS = {
+    "disparity": "disparity",
+    "relative_depth": "relative",
+    "metric_depth": "metric",
+}
 
 #: Confidence activations: raw model output -> confidence_raw.
 ACTIVATIONS = ("none", "exp", "sigmoid", "1+exp")
@@ -68,7 +73,10 @@ _AXIS_SIGN = {"right": 1.0, "left": -1.0, "down": 1.0, "up": -1.0, "forward": 1.
 #: Normal frames a spec may name: ``x_<right|left>_y_<down|up>_z_<forward|viewer>``,
 #: plus ``opencv`` (x right, y down, z forward) and ``opengl`` (x right, y up, z toward the viewer).
 FRAMES = ("opencv", "opengl") + tuple(
-    f"x_{x}_y_{y}_z_{z}" for x in ("right", "left") for y in ("down", "up") for z in ("forward", "viewer")
+    f"x_{x}_y_{y}_z_{z}"
+    for x in ("right", "left")
+    for y in ("down", "up")
+    for z in ("forward", "viewer")
 )
 
 _SCHEMA_FILE = "model-spec.schema.json"
@@ -142,29 +150,37 @@ class ModelSpec:
 
 # --------------------------------------------------------------------------- loading and validation
 
+
 def _specs_dir():
     return resources.files("priorbake.models.spec") / "builtin"
 
 
 def builtin_specs() -> list[str]:
     """Names of the specs shipped with priorbake, sorted."""
-    return sorted(p.name[: -len(".toml")] for p in _specs_dir().iterdir() if p.name.endswith(".toml"))
+    return sorted(
+        p.name[: -len(".toml")] for p in _specs_dir().iterdir() if p.name.endswith(".toml")
+    )
 
 
 def _schema() -> dict:
-    return json.loads((resources.files("priorbake") / "schemas" / _SCHEMA_FILE).read_text("utf-8"))
+    return schema(_SCHEMA_FILE)
 
 
 def load_spec(spec: str | Path) -> ModelSpec:
     """A built-in spec by name (``"depth-anything-v2"``) or a spec file (path)."""
     text = str(spec)
-    is_path = (isinstance(spec, Path) or text.endswith(".toml") or "/" in text or "\\" in text
-               or Path(text).is_file())
+    is_path = (
+        isinstance(spec, Path)
+        or text.endswith(".toml")
+        or "/" in text
+        or "\\" in text
+        or Path(text).is_file()
+    )
     if not is_path:
         if text not in builtin_specs():
             raise InputError(
                 f"unknown model {text!r}: built-in specs are {', '.join(builtin_specs())}; "
-                f"for another model pass its spec file with --spec FILE (see models/README.md)"
+                f"for another model pass its spec file with --spec FILE (see `priorbake models --guide`)"
             )
         raw = (_specs_dir() / f"{text}.toml").read_bytes()
         return parse_spec(raw, source=text)
@@ -200,7 +216,9 @@ def parse_spec(raw: bytes | str | dict, source: str = "<spec>") -> ModelSpec:
             raise InputError(f"spec {source}: not valid TOML: {exc}") from None
 
     validator = jsonschema.Draft202012Validator(_schema())
-    errors = sorted(validator.iter_errors(data), key=lambda e: (list(map(str, e.absolute_path)), e.message))
+    errors = sorted(
+        validator.iter_errors(data), key=lambda e: (list(map(str, e.absolute_path)), e.message)
+    )
     if errors:
         err = jsonschema.exceptions.best_match(errors)
         where = _where(err.absolute_path)
@@ -214,7 +232,10 @@ def parse_spec(raw: bytes | str | dict, source: str = "<spec>") -> ModelSpec:
     size = inp["size"]
     given = [k for k in ("width", "height", "long_side", "short_side") if k in size]
     if given not in (["width", "height"], ["long_side"], ["short_side"]):
-        fail("input.size", f"give exactly one of width and height, long_side, short_side (got {', '.join(given) or 'none'})")
+        fail(
+            "input.size",
+            f"give exactly one of width and height, long_side, short_side (got {', '.join(given) or 'none'})",
+        )
     lo, hi = inp.get("range", [0, 1])
     if not lo < hi:
         fail("input.range", f"expected [low, high] with low < high, got {[lo, hi]}")
@@ -239,24 +260,35 @@ def parse_spec(raw: bytes | str | dict, source: str = "<spec>") -> ModelSpec:
     for k, out in enumerate(data["outputs"]):
         kind = out["kind"]
         role = "depth" if kind in DEPTH_OUTPUT_KINDS else kind
-        allowed = {"depth": {"scale"}, "normal": {"frame", "encoding"}, "confidence": {"activation"}}[role]
+        allowed = {
+            "depth": {"scale"},
+            "normal": {"frame", "encoding"},
+            "confidence": {"activation"},
+        }[role]
         for key in ("scale", "frame", "encoding", "activation"):
             if key in out and key not in allowed:
                 fail(f"outputs[{k}].{key}", f"not used by kind {kind!r} (only by {_users_of(key)})")
         if role in seen:
-            fail(f"outputs[{k}].kind", f"a second {role} output ({kind!r}); outputs[{seen[role]}] is already the {role}")
+            fail(
+                f"outputs[{k}].kind",
+                f"a second {role} output ({kind!r}); outputs[{seen[role]}] is already the {role}",
+            )
         seen[role] = k
-        outputs.append(OutputSpec(
-            kind=kind,
-            names=tuple(out["names"]),
-            ranks=tuple(out["ranks"]),
-            scale=float(out.get("scale", 1.0)),
-            frame=out.get("frame"),
-            encoding=out.get("encoding", "signed"),
-            activation=out.get("activation"),
-        ))
+        outputs.append(
+            OutputSpec(
+                kind=kind,
+                names=tuple(out["names"]),
+                ranks=tuple(out["ranks"]),
+                scale=float(out.get("scale", 1.0)),
+                frame=out.get("frame"),
+                encoding=out.get("encoding", "signed"),
+                activation=out.get("activation"),
+            )
+        )
     if "depth" not in seen and "normal" not in seen:
-        fail("outputs", "needs a depth (disparity, relative_depth, metric_depth) or a normal output")
+        fail(
+            "outputs", "needs a depth (disparity, relative_depth, metric_depth) or a normal output"
+        )
     return ModelSpec(
         name=data["name"],
         kind=data["kind"],
@@ -279,6 +311,7 @@ def _users_of(key: str) -> str:
 
 
 # --------------------------------------------------------------------------- the model
+
 
 def _activate(x: np.ndarray, activation: str) -> np.ndarray:
     with np.errstate(over="ignore", invalid="ignore"):
@@ -337,8 +370,14 @@ class SpecModel(PriorModel):
         self._onnx_hw = (h, w)
 
     @classmethod
-    def load(cls, spec: str | Path | ModelSpec, weights: str | Path, device: str = "auto",
-             *, threads: int | None = None) -> SpecModel:
+    def load(
+        cls,
+        spec: str | Path | ModelSpec,
+        weights: str | Path,
+        device: str = "auto",
+        *,
+        threads: int | None = None,
+    ) -> SpecModel:
         """Parse ``spec`` (built-in name, TOML path, or a :class:`ModelSpec`), open ``weights``."""
         parsed = spec if isinstance(spec, ModelSpec) else load_spec(spec)
         return cls(parsed, open_session(weights, device, threads=threads))
@@ -381,7 +420,9 @@ class SpecModel(PriorModel):
             "outputs": {o.role: self.roles[o.role] for o in self.spec.outputs},
         }
 
-    def predict(self, rgb: np.ndarray, K: np.ndarray, size: tuple[int, int] | None = None) -> ViewPrediction:
+    def predict(
+        self, rgb: np.ndarray, K: np.ndarray, size: tuple[int, int] | None = None
+    ) -> ViewPrediction:
         """Run one view.
 
         Args:
@@ -438,8 +479,11 @@ class SpecModel(PriorModel):
             item = images[i]
             tensor, plan = item if isinstance(item, tuple) else self._tensor(item.rgb)
             raw[i] = (self._infer(tensor), plan)
-        return BatchResult(predictions={}, seconds_in_model=self.session.seconds_in_run - before,
-                           extras={"raw": raw})
+        return BatchResult(
+            predictions={},
+            seconds_in_model=self.session.seconds_in_run - before,
+            extras={"raw": raw},
+        )
 
     def finish(self, scene: Scene, batch: Batch, result: BatchResult) -> BatchResult:
         for i, (raw, plan) in result.extras.pop("raw", {}).items():
@@ -461,6 +505,8 @@ def _unit_facing(normal: np.ndarray, K: np.ndarray) -> np.ndarray:
     n = np.ascontiguousarray(normal, dtype=np.float32)
     length = np.sqrt(np.einsum("hwc,hwc->hw", n, n))
     with np.errstate(invalid="ignore", divide="ignore"):
-        inv = np.where(length > 1e-12, np.float32(1.0) / length, np.float32(np.nan)).astype(np.float32)
+        inv = np.where(length > 1e-12, np.float32(1.0) / length, np.float32(np.nan)).astype(
+            np.float32
+        )
     n = n * inv[..., None]
     return orient_normals(n, K)

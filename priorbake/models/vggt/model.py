@@ -76,6 +76,7 @@ _POSE = TensorSpec("pose_enc", ("pose_enc",), (3, 2))
 
 # --------------------------------------------------------------------------- outputs
 
+
 def quat_to_rotation(quat: np.ndarray) -> np.ndarray:
     """Rotation matrices of quaternions in (x, y, z, w) order (scalar last), as VGGT writes them.
 
@@ -89,11 +90,20 @@ def quat_to_rotation(quat: np.ndarray) -> np.ndarray:
         raise ShapeError(f"quat: expected shape (..., 4), got {q.shape}")
     x, y, z, w = np.moveaxis(q, -1, 0)
     two_s = 2.0 / np.sum(q * q, axis=-1)
-    rot = np.stack([
-        1 - two_s * (y * y + z * z), two_s * (x * y - z * w), two_s * (x * z + y * w),
-        two_s * (x * y + z * w), 1 - two_s * (x * x + z * z), two_s * (y * z - x * w),
-        two_s * (x * z - y * w), two_s * (y * z + x * w), 1 - two_s * (x * x + y * y),
-    ], axis=-1)
+    rot = np.stack(
+        [
+            1 - two_s * (y * y + z * z),
+            two_s * (x * y - z * w),
+            two_s * (x * z + y * w),
+            two_s * (x * y + z * w),
+            1 - two_s * (x * x + z * z),
+            two_s * (y * z - x * w),
+            two_s * (x * z - y * w),
+            two_s * (y * z + x * w),
+            1 - two_s * (x * x + y * y),
+        ],
+        axis=-1,
+    )
     return rot.reshape(q.shape[:-1] + (3, 3))
 
 
@@ -127,13 +137,20 @@ def frames_first(values: np.ndarray, n_frames: int, role: str) -> np.ndarray:
     a = np.asarray(values)
     core = 2 if role == "pose_enc" else 3
     shape = a.shape
-    if role == "depth" and a.ndim in (4, 5) and a.shape[-1] == 1 and (a.ndim == 5 or a.shape[0] == n_frames):
+    if (
+        role == "depth"
+        and a.ndim in (4, 5)
+        and a.shape[-1] == 1
+        and (a.ndim == 5 or a.shape[0] == n_frames)
+    ):
         a = a[..., 0]
     if a.ndim == core + 1 and a.shape[0] == 1:
         a = a[0]
     if a.ndim != core or a.shape[0] != n_frames or (role == "pose_enc" and a.shape[1] != 9):
         want = {"depth": "[1,S,H,W,1]", "depth_conf": "[1,S,H,W]", "pose_enc": "[1,S,9]"}[role]
-        raise ShapeError(f"VGGT output {role}: expected {want} with S={n_frames}, got {list(shape)}")
+        raise ShapeError(
+            f"VGGT output {role}: expected {want} with S={n_frames}, got {list(shape)}"
+        )
     return a
 
 
@@ -141,7 +158,9 @@ def _static(dim) -> int | None:
     return dim if isinstance(dim, int) and not isinstance(dim, bool) and dim > 0 else None
 
 
-def input_layout(shape: tuple, path: Path | str, preprocess: str | None = None) -> tuple[str, int | None]:
+def input_layout(
+    shape: tuple, path: Path | str, preprocess: str | None = None
+) -> tuple[str, int | None]:
     """The preprocessing an export takes, from its declared ``input_images`` shape.
 
     Static 518 x 518 -> ``"pad"``; a dynamic height -> ``"crop"`` (the width
@@ -158,10 +177,14 @@ def input_layout(shape: tuple, path: Path | str, preprocess: str | None = None) 
     """
     dims = "[" + ",".join("?" if _static(d) is None else str(d) for d in shape) + "]"
     if len(shape) != 4:
-        raise InputError(f"{path}: input_images has shape {dims}; the VGGT contract is [S,3,518,518]")
+        raise InputError(
+            f"{path}: input_images has shape {dims}; the VGGT contract is [S,3,518,518]"
+        )
     frames, channels, height, width = (_static(d) for d in shape)
     if channels not in (None, 3):
-        raise InputError(f"{path}: input_images has shape {dims}; the VGGT contract is [S,3,518,518] (RGB)")
+        raise InputError(
+            f"{path}: input_images has shape {dims}; the VGGT contract is [S,3,518,518] (RGB)"
+        )
     if (height is not None and height != VGGT_SIZE) or (width is not None and width != VGGT_SIZE):
         raise InputError(
             f"{path}: input_images has shape {dims}, but VGGT takes 518-pixel inputs: expected "
@@ -182,6 +205,7 @@ def input_layout(shape: tuple, path: Path | str, preprocess: str | None = None) 
 
 # --------------------------------------------------------------------------- the model
 
+
 class VGGTModel(PriorModel):
     """VGGT from an ONNX export, run in windows of neighbouring views.
 
@@ -199,8 +223,16 @@ class VGGTModel(PriorModel):
     has_confidence = True
     allows_nan = False
 
-    def __init__(self, session: OnnxModel, roles: dict[str, str], *, preprocess: str,
-                 max_frames: int, context: int, static_frames: int | None):
+    def __init__(
+        self,
+        session: OnnxModel,
+        roles: dict[str, str],
+        *,
+        preprocess: str,
+        max_frames: int,
+        context: int,
+        static_frames: int | None,
+    ):
         self.session = session
         self.roles = dict(roles)
         self.preprocess = preprocess
@@ -212,8 +244,16 @@ class VGGTModel(PriorModel):
         self.allows_nan = preprocess == "crop"
 
     @classmethod
-    def load(cls, weights: Path | str, device: str = "auto", *, max_frames: int = DEFAULT_MAX_FRAMES,
-             context: int = 0, preprocess: str | None = None, threads: int | None = None) -> VGGTModel:
+    def load(
+        cls,
+        weights: Path | str,
+        device: str = "auto",
+        *,
+        max_frames: int = DEFAULT_MAX_FRAMES,
+        context: int = 0,
+        preprocess: str | None = None,
+        threads: int | None = None,
+    ) -> VGGTModel:
         """Open an export and check it against the VGGT contract.
 
         Args:
@@ -232,8 +272,14 @@ class VGGTModel(PriorModel):
         outputs = list(_OUTPUTS) + ([_POSE] if _POSE.names[0] in session.outputs else [])
         roles = check_contract(session, [_INPUT], outputs, contract="VGGT")
         mode, frames = input_layout(session.inputs[roles["images"]].shape, session.path, preprocess)
-        return cls(session, roles, preprocess=mode, max_frames=max_frames, context=context,
-                   static_frames=frames)
+        return cls(
+            session,
+            roles,
+            preprocess=mode,
+            max_frames=max_frames,
+            context=context,
+            static_frames=frames,
+        )
 
     # ---- provenance
 
@@ -242,11 +288,23 @@ class VGGTModel(PriorModel):
         if self.preprocess == "pad":
             pre = {"mode": "pad", "size": VGGT_SIZE, "patch": PATCH, "pad_value": 1.0}
         else:
-            pre = {"mode": "crop", "width": VGGT_SIZE, "max_height": VGGT_SIZE, "patch": PATCH,
-                   "pad_value": 1.0, "outside_crop": "nan"}
-        pre.update({"input": self.roles["images"], "dtype": np.dtype(info.dtype).name,
-                    "resize": "bicubic (cv2.INTER_CUBIC), clipped to [0, 1]",
-                    "alpha": "composited on white", "postprocess": "bilinear to view size"})
+            pre = {
+                "mode": "crop",
+                "width": VGGT_SIZE,
+                "max_height": VGGT_SIZE,
+                "patch": PATCH,
+                "pad_value": 1.0,
+                "outside_crop": "nan",
+            }
+        pre.update(
+            {
+                "input": self.roles["images"],
+                "dtype": np.dtype(info.dtype).name,
+                "resize": "bicubic (cv2.INTER_CUBIC), clipped to [0, 1]",
+                "alpha": "composited on white",
+                "postprocess": "bilinear to view size",
+            }
+        )
         return {
             "model": "vggt",
             "weights": weights_info(self.session.path),
@@ -295,7 +353,9 @@ class VGGTModel(PriorModel):
         # finish needs where the views sit, not the input tensor: drop it now,
         # so a pass waiting for the writer holds only its outputs.
         layout = _Prepared(prepared.indices, None, prepared.placements, prepared.tensor.shape[0])
-        result = BatchResult(predictions={}, seconds_in_model=seconds, extras={"raw": out, "prepared": layout})
+        result = BatchResult(
+            predictions={}, seconds_in_model=seconds, extras={"raw": out, "prepared": layout}
+        )
         return result if isinstance(images, _Prepared) else self.finish(scene, batch, result)
 
     def finish(self, scene: Scene, batch: Batch, result: BatchResult) -> BatchResult:
@@ -309,7 +369,9 @@ class VGGTModel(PriorModel):
         depth = frames_first(out[self.roles["depth"]], frames, "depth")[:n]
         conf = frames_first(out[self.roles["depth_conf"]], frames, "depth_conf")[:n]
         if depth.shape != conf.shape:
-            raise ShapeError(f"VGGT outputs: depth {list(depth.shape)} and depth_conf {list(conf.shape)} differ")
+            raise ShapeError(
+                f"VGGT outputs: depth {list(depth.shape)} and depth_conf {list(conf.shape)} differ"
+            )
 
         predictions: dict[int, ViewPrediction] = {}
         nonfinite = []
@@ -324,8 +386,10 @@ class VGGTModel(PriorModel):
             predictions[i] = ViewPrediction(depth_model=d, confidence_raw=c)
 
         cams = None
-        extras: dict = {"placements": {i: p.as_dict() for i, p in zip(indices, placements, strict=True)},
-                        "nonfinite": nonfinite}
+        extras: dict = {
+            "placements": {i: p.as_dict() for i, p in zip(indices, placements, strict=True)},
+            "nonfinite": nonfinite,
+        }
         if "pose_enc" in self.roles:
             pose = frames_first(out[self.roles["pose_enc"]], frames, "pose_enc")[:n]
             if np.isfinite(pose).all():
@@ -360,6 +424,8 @@ def _finite_in_view(values: np.ndarray, placement: Placement) -> bool:
     h_out, w_out = values.shape
     fw, fh = placement.frame
     x_lo, y_lo, x_hi, y_hi = placement.visible
-    region = values[int(np.floor(y_lo * h_out / fh)) : int(np.ceil(y_hi * h_out / fh)),
-                    int(np.floor(x_lo * w_out / fw)) : int(np.ceil(x_hi * w_out / fw))]
+    region = values[
+        int(np.floor(y_lo * h_out / fh)) : int(np.ceil(y_hi * h_out / fh)),
+        int(np.floor(x_lo * w_out / fw)) : int(np.ceil(x_hi * w_out / fw)),
+    ]
     return bool(np.isfinite(region).all())

@@ -53,6 +53,7 @@ PREPROCESS_MODES = ("pad", "crop")
 
 # --------------------------------------------------------------------------- geometry of pre-processing
 
+
 def _scaled_side(side: int, other: int) -> int:
     """``round(side * 518 / other / 14) * 14``, VGGT's own expression and rounding."""
     return max(PATCH, round(side * (VGGT_SIZE / other) / PATCH) * PATCH)
@@ -126,8 +127,13 @@ class Placement:
         return max(self.x0, 0), max(self.y0, 0), min(self.x0 + rw, fw), min(self.y0 + rh, fh)
 
     def as_dict(self) -> dict:
-        return {"size": list(self.size), "resized": list(self.resized), "x0": self.x0, "y0": self.y0,
-                "frame": list(self.frame)}
+        return {
+            "size": list(self.size),
+            "resized": list(self.resized),
+            "x0": self.x0,
+            "y0": self.y0,
+            "frame": list(self.frame),
+        }
 
 
 def _pad_placement(size: tuple[int, int]) -> Placement:
@@ -138,7 +144,9 @@ def _pad_placement(size: tuple[int, int]) -> Placement:
 def _crop_placement(size: tuple[int, int], frame_h: int | None = None) -> Placement:
     rh, top, fh = crop_geometry(size)
     frame_h = fh if frame_h is None else frame_h
-    return Placement(_as_size(size), (VGGT_SIZE, rh), 0, (frame_h - fh) // 2 - top, (VGGT_SIZE, frame_h))
+    return Placement(
+        _as_size(size), (VGGT_SIZE, rh), 0, (frame_h - fh) // 2 - top, (VGGT_SIZE, frame_h)
+    )
 
 
 def _check_rgb(rgb: np.ndarray) -> np.ndarray:
@@ -160,7 +168,9 @@ def _place(rgb: np.ndarray, placement: Placement, out: np.ndarray) -> None:
         resized = cv2.resize(rgb, (rw, rh), interpolation=cv2.INTER_CUBIC)
     resized = np.clip(resized, 0.0, 1.0, out=None if resized is rgb else resized)
     x_lo, y_lo, x_hi, y_hi = placement.visible
-    part = resized[y_lo - placement.y0 : y_hi - placement.y0, x_lo - placement.x0 : x_hi - placement.x0]
+    part = resized[
+        y_lo - placement.y0 : y_hi - placement.y0, x_lo - placement.x0 : x_hi - placement.x0
+    ]
     out[:, y_lo:y_hi, x_lo:x_hi] = np.moveaxis(part, 2, 0)
     # the pad (``out`` may be uninitialised: every pixel is written once)
     out[:, :y_lo] = 1.0
@@ -228,6 +238,7 @@ def place_batch(rgbs: list[np.ndarray], mode: str) -> tuple[np.ndarray, list[Pla
 
 
 # --------------------------------------------------------------------------- undoing it
+
 
 def _axis(coords: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Linear-interpolation taps along one axis, clamped to pixels lo..hi (inclusive)."""

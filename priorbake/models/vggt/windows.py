@@ -39,7 +39,9 @@ def _canonical_order(n_views: int, names: list[str] | None) -> np.ndarray:
     if len(names) != n_views:
         raise ShapeError(f"names: expected {n_views} names (one per camera), got {len(names)}")
     if len(set(names)) != n_views:
-        raise InputError("view names must be unique to plan windows; the scene has duplicate image names")
+        raise InputError(
+            "view names must be unique to plan windows; the scene has duplicate image names"
+        )
     return np.array(sorted(range(n_views), key=lambda i: names[i]), dtype=np.int64)
 
 
@@ -74,7 +76,11 @@ def plan_windows(
     cams = np.asarray(cam_from_world, dtype=np.float64)
     if cams.ndim != 3 or cams.shape[1:] != (3, 4) or cams.shape[0] == 0:
         raise ShapeError(f"cam_from_world: expected shape (V, 3, 4) with V >= 1, got {cams.shape}")
-    if isinstance(max_frames, bool) or not isinstance(max_frames, int | np.integer) or max_frames < 1:
+    if (
+        isinstance(max_frames, bool)
+        or not isinstance(max_frames, int | np.integer)
+        or max_frames < 1
+    ):
         raise InputError(f"--max-frames must be a whole number >= 1, got {max_frames!r}")
     if isinstance(context, bool) or not isinstance(context, int | np.integer) or context < 0:
         raise InputError(f"--context must be a whole number >= 0, got {context!r}")
@@ -113,7 +119,9 @@ def plan_windows(
             extra = outside[np.lexsort((outside, closeness))][:context]
         write = np.sort(members)
         run = np.sort(np.concatenate([members, extra]))
-        batches.append(Batch(run=[int(canon[k]) for k in run], write=[int(canon[k]) for k in write]))
+        batches.append(
+            Batch(run=[int(canon[k]) for k in run], write=[int(canon[k]) for k in write])
+        )
     return batches
 
 
@@ -141,6 +149,8 @@ def describe_plan(batches: list[Batch], names: list[str]) -> list[str]:
             f"pass {k + 1}/{len(batches)}: {len(batch.run)} frames, writes {len(batch.write)}: "
             + ", ".join(names[i] for i in batch.write)
         )
-        line += f"; context {len(context)}" + (": " + ", ".join(names[i] for i in context) if context else "")
+        line += f"; context {len(context)}" + (
+            ": " + ", ".join(names[i] for i in context) if context else ""
+        )
         lines.append(line)
     return lines

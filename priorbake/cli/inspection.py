@@ -1,0 +1,128 @@
+"""`priorbake inspect`: report what a cache holds, validate it, preview it."""
+
+from __future__ import annotations
+
+import json
+
+import click
+from rich.markup import escape
+
+from priorbake.cli.common import out, user_errors
+from priorbake.errors import InputError
+
+
+@click.command()
+@click.argument("cache_path", type=click.Path())
+@click.option(
+    "--validate",
+    is_flag=True,
+    help="Check schema, shapes, NaN fractions and completeness (exit 1 on a problem).",
+)
+@click.option(
+    "--preview",
+    type=click.Path(dir_okay=False),
+    help="Write a PNG contact sheet: image | depth | normal | confidence.",
+)
+@click.option("--prior", "priors", multiple=True, help="Only these priors (repeatable).")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+def inspect(cache_path, validate, preview, priors, as_json):
+    """Report what a cache holds."""
+    from priorbake.cache.reader import open_cache
+    from priorbake.report.inspection import inspect_cache
+    from priorbake.report.preview import write_preview
+
+    with user_errors():
+        report = inspect_cache(cache_path, validate=validate)
+        if priors:
+            missing = [p for p in priors if p not in report["priors"]]
+            if missing:
+                raise InputError(
+                    f"--prior {missing[0]}: not in {cache_path} (it has: {', '.join(report['priors']) or 'none'})"
+                )
+            report["priors"] = {k: v for k, v in report["priors"].items() if k in priors}
+        if preview:
+            write_preview(open_cache(cache_path), preview, list(report["priors"]))
+    if as_json:
+        out.print_json(json.dumps(report))
+    else:
+        print_report(report)
+        if preview:
+            out.print(f"preview: {preview}")
+    if validate and report["problems"]:
+        raise click.ClickException(
+            f"{len(report['problems'])} problems in {cache_path} (listed above)"
+        )
+
+
+def _fmt(x, digits=4) -> str:
+    return "-" if x is None else f"{x:.{digits}g}"
+
+
+def print_report(report: dict) -> None:
+    scene = report["scene"]
+    out.print(
+        f"[bold]{report['path']}[/]  ({report['format']['name']} {report['format']['version']}, written by priorbake {report['writer']['version']})"
+    )
+    out.print(
+        f"scene {scene['id']} ({scene['layout']}) from {scene['source']}: {report['views']} views, "
+        f"{report['size_range']['width'][1]}x{report['size_range']['height'][1]} max, scale {scene['scale']}, sparse points: {scene.get('has_sparse')}"
+    )
+    if not report["priors"]:
+        out.print("no priors yet")
+    for name, p in report["priors"].items():
+        out.print(
+            f"\n[bold]{name}[/]: {p['model']} ({p['kind']}), {p['done']}/{p['total']} views done, {p['status']}"
+        )
+        w = p["weights"]
+        out.print(
+            f"  weights: {w['file']} sha256 {w['sha256'][:16]}… {w['bytes']:,} bytes"
+            if w
+            else "  weights: none"
+        )
+        if p.get("runtime"):
+            out.print(escape(f"  runtime: {json.dumps(p['runtime'])}"))
+        out.print(
+            escape(
+                f"  options: {json.dumps(p['options'])}  preprocess: {json.dumps(p['preprocess'])}"
+            )
+        )
+        for arr, meta in p["arrays"].items():
+            out.print(f"  {arr:<15} {meta['dtype']:<8} {tuple(meta['shape'])}")
+        d = p["depth_attrs"]
+        out.print(f"  depth: {d['kind']}, units {d['units']}, aligned {d['aligned']}")
+        if d.get("note"):
+            out.print(f"  [yellow]note:[/] {escape(d['note'])}")
+        for key in ("depth_percentiles", "depth_model_percentiles"):
+            if p[key]:
+                out.print(
+                    f"  {key.replace('_percentiles', '')} p1/p50/p99: "
+                    + " / ".join(_fmt(p[key][q]) for q in ("p1", "p50", "p99"))
+                )
+        if p["confidence"]:
+            c = p["confidence"]
+            derived = p["confidence_attrs"].get("derived")
+            out.print(
+                f"  confidence: mean {c['mean']:.3f}, {100 * c['fraction_above_0.5']:.1f}% above 0.5"
+                + (f" (derived: {derived.get('method')})" if derived else "")
+            )
+        a = p["alignment"]
+        if d["aligned"] == "native":
+            out.print("  alignment: none needed (the model's depth is in scene units)")
+        elif d["kind"] != "none":
+            out.print(
+                f"  alignment: {a['aligned_views']} views aligned, rmse median {_fmt(a['rmse_median'])} max {_fmt(a['rmse_max'])} (scene units)"
+            )
+        if p.get("windows"):
+            w = p["windows"]
+            seams = w["context_disagreement"]
+            out.print(
+                f"  windows: {w['context_views']} views also run as context; their aligned depth there differs from "
+                f"the written one by {_fmt(seams['median'], 3)} median, {_fmt(seams['max'], 3)} max (relative, "
+                f"{len(seams['views'])} views compared)"
+            )
+        for view, reason in p["failed"].items():
+            out.print(f"  [red]failed[/] {escape(view)}: {escape(reason)}")
+    for problem in report.get("problems", []):
+        out.print(f"[red]problem:[/] {escape(problem)}")
+    if "problems" in report and not report["problems"]:
+        out.print("validate: no problems")

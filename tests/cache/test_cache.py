@@ -1,0 +1,444 @@
+"""Cache format v1: layout, round trips, versions, locks, provenance."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+from click.testing import CliRunner
+
+import priorbake
+from priorbake.cache import CacheWriter, open_cache
+from priorbake.cache.lock import LOCK_NAME
+from priorbake.cli import main
+from priorbake.errors import CacheLockedError, InputError, ShapeError, VersionError
+from priorbake.scene.types import Scene, View
+
+ATTRS = {
+    "model": "test-model",
+    "kind": "multiview",
+    "weights": {"file": "m.onnx", "sha256": "a" * 64, "bytes": 10},
+    "runtime": {"onnxruntime": "x"},
+    "preprocess": {"mode": "pad"},
+    "options": {"max_frames": 4},
+    "outputs": {"depth": "depth"},
+    "depth": {"kind": "relative", "units": "model", "aligned": "none"},
+    "normal": {"frame": "opencv_camera", "source": "none"},
+    "confidence": {"normalization": "minmax"},
+}
+
+
+def make_scene(root: Path, sizes=((8, 6), (5, 4), (8, 6))) -> Scene:
+    root.mkdir(parents=True, exist_ok=True)
+    views = []
+    for i, (w, h) in enumerate(sizes):
+        path = root / f"{i:04d}.png"
+        path.write_bytes(b"x" * (10 + i))
+        K = np.array([[10.0, 0, w / 2], [0, 10.0, h / 2], [0, 0, 1]])
+        cfw = np.hstack([np.eye(3), np.array([[i], [0.0], [1.0]])])
+        views.append(View(name=path.name, image_path=path, size=(w, h), K=K, cam_from_world=cfw))
+    return Scene(id="test/scene", layout="colmap", root=root, image_dir=root, views=views)
+
+
+def maps_for(view: View, seed: int):
+    w, h = view.size
+    rng = np.random.default_rng(seed)
+    normal = rng.normal(size=(h, w, 3))
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    return {
+        "depth": rng.uniform(1, 2, (h, w)).astype(np.float32),
+        "depth_model": rng.uniform(0, 1, (h, w)).astype(np.float32),
+        "confidence": rng.uniform(0, 1, (h, w)).astype(np.float32),
+        "confidence_raw": rng.uniform(1, 5, (h, w)).astype(np.float32),
+        "normal": normal.astype(np.float32),
+        "alignment": np.array([2.0, 0.5, 0.01]),
+    }
+
+
+@pytest.fixture
+def scene(tmp_path):
+    return make_scene(tmp_path / "scene")
+
+
+def write_all(path, scene, attrs=ATTRS, confidence=True):
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", attrs, has_confidence=confidence)
+        for i, view in enumerate(scene.views):
+            maps = maps_for(view, i)
+            if not confidence:
+                maps.pop("confidence"), maps.pop("confidence_raw")
+            pw.write_view(i, **maps)
+        pw.finish()
+        cw.finish()
+
+
+def test_round_trip_strips_padding_and_keeps_dtypes(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    cache = priorbake.open_cache(path)
+    assert cache.names == ["0000.png", "0001.png", "0002.png"]
+    assert cache.sizes.tolist() == [[8, 6], [5, 4], [8, 6]]
+    prior = cache.prior("p")
+    assert prior.attrs["status"] == "complete"
+    g = zarr.open_group(str(path), mode="r")
+    assert g["priors/p/depth"].shape == (3, 6, 8)
+    assert g["priors/p/depth"].chunks == (1, 6, 8)
+    assert g["priors/p/normal"].chunks == (1, 6, 8, 3)
+    assert g["priors/p/done"].chunks == (1,)
+    assert str(g["priors/p/confidence"].dtype) == "float16"
+    assert str(g["priors/p/normal"].dtype) == "float16"
+    assert str(g["priors/p/depth"].dtype) == "float32"
+    # The small view is NaN-padded on disk and comes back at its own size.
+    assert (
+        np.isnan(g["priors/p/depth"][1, 4:, :]).all()
+        and np.isnan(g["priors/p/depth"][1, :, 5:]).all()
+    )
+    for i, view in enumerate(scene.views):
+        expect = maps_for(view, i)
+        got = prior[i]
+        assert got is not None and got.size == view.size and got.name == view.name
+        np.testing.assert_array_equal(got.depth, expect["depth"])
+        np.testing.assert_array_equal(got.depth_model, expect["depth_model"])
+        np.testing.assert_allclose(got.confidence, expect["confidence"], atol=2**-11)  # float16
+        np.testing.assert_allclose(got.normal, expect["normal"], atol=2**-10)
+        np.testing.assert_array_equal(got.alignment, expect["alignment"])
+        np.testing.assert_array_equal(got.K, view.K)
+        np.testing.assert_array_equal(got.cam_from_world, view.cam_from_world)
+        assert got.depth.dtype == np.float32 and got.normal.dtype == np.float32
+    by_name = prior["0001.png"]
+    assert by_name.index == 1 and by_name.depth.shape == (4, 5)
+
+
+def test_monocular_prior_has_no_confidence(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene, confidence=False)
+    view = open_cache(path).prior("p")[0]
+    assert view.confidence is None and view.confidence_raw is None
+    assert view.depth is not None
+
+
+def test_write_view_checks_shape(tmp_path, scene):
+    with CacheWriter(tmp_path / "c.zarr", scene) as cw:
+        pw = cw.prior("p", ATTRS, has_confidence=True)
+        with pytest.raises(ShapeError) as err:
+            pw.write_view(1, depth=np.zeros((6, 8), np.float32))
+    assert str(err.value) == "depth of view 1 (0001.png): expected shape (4, 5), got (6, 8)"
+
+
+def test_resume_keeps_done_views(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", ATTRS, has_confidence=True)
+        pw.write_view(0, **maps_for(scene.views[0], 0))
+        assert pw.finish() == "partial"
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", ATTRS, has_confidence=True)
+        assert pw.done.tolist() == [True, False, False]
+        for i in (1, 2):
+            pw.write_view(i, **maps_for(scene.views[i], i))
+        assert pw.finish() == "complete"
+    np.testing.assert_array_equal(
+        open_cache(path).prior("p")[0].depth, maps_for(scene.views[0], 0)["depth"]
+    )
+
+
+def test_other_weights_refused_without_force(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    other = {**ATTRS, "weights": {"file": "m.onnx", "sha256": "b" * 64, "bytes": 10}}
+    with CacheWriter(path, scene) as cw, pytest.raises(InputError) as err:
+        cw.prior("p", other, has_confidence=True)
+    assert str(err.value) == (
+        f"{path}: prior 'p' was written with other weights (weights sha256 aaaaaaaaaaaa… in the cache, "
+        "bbbbbbbbbbbb… now); pass --force to rebake it, or --name to keep both"
+    )
+    # Nothing was lost by the refusal.
+    assert open_cache(path).prior("p").done.all()
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", other, has_confidence=True, force=True)
+        assert not pw.done.any()
+        assert cw.notes == ["rebaking prior 'p' from scratch (--force; weights changed)"]
+
+
+def test_other_options_refused(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    other = {**ATTRS, "options": {"max_frames": 8}}
+    with CacheWriter(path, scene) as cw, pytest.raises(InputError, match="other options"):
+        cw.prior("p", other, has_confidence=True)
+
+
+def test_changed_images_refused(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    (scene.root / "0001.png").write_bytes(b"changed image, another size")
+    with pytest.raises(InputError) as err, CacheWriter(path, scene):
+        pass
+    assert str(err.value) == (
+        f"{path}: the images changed since it was written; pass --force to replace the cache, or another --cache-dir"
+    )
+    assert not (path / LOCK_NAME).exists()
+
+
+def _set_version(path: Path, version: str) -> None:
+    meta_path = path / "zarr.json"
+    meta = json.loads(meta_path.read_text())
+    meta["attributes"]["priorbake"]["version"] = version
+    meta.pop("consolidated_metadata", None)
+    meta_path.write_text(json.dumps(meta))
+
+
+def test_newer_major_version_refused(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    _set_version(path, "2.0")
+    with pytest.raises(VersionError) as err:
+        open_cache(path)
+    expected = (
+        f"{path}: cache format version 2.0 (written by priorbake {priorbake.__version__}) is newer than "
+        f"this priorbake {priorbake.__version__} reads (format 1.x); upgrade priorbake to "
+        f"{priorbake.__version__} or later"
+    )
+    assert str(err.value) == expected
+    result = CliRunner().invoke(main, ["inspect", str(path)])
+    assert result.exit_code == 2
+    assert result.output.strip().splitlines()[-1] == f"Error: {expected}"
+    # The writer refuses it too, and leaves no lock behind.
+    with pytest.raises(VersionError), CacheWriter(path, scene):
+        pass
+    assert not (path / LOCK_NAME).exists()
+
+
+def test_newer_minor_version_is_read(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    _set_version(path, "1.7")
+    assert open_cache(path).version == (1, 7)
+
+
+def test_older_version_without_migration_refused(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    _set_version(path, "0.9")
+    with pytest.raises(VersionError) as err:
+        open_cache(path)
+    assert str(err.value) == (
+        f"{path}: cache format version 0.9 is older than this priorbake reads (1.x) and no migration "
+        "exists; rebake the scene with `priorbake run --force`"
+    )
+
+
+def test_migration_registry_upgrades_older_store(tmp_path, scene, monkeypatch):
+    from priorbake.cache import migrate
+
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    _set_version(path, "0.9")
+
+    def to_1_0(store: Path) -> str:
+        _set_version(store, "1.0")
+        return "1.0"
+
+    monkeypatch.setitem(migrate.MIGRATIONS, (0, 9), to_1_0)
+    cache = open_cache(path)
+    assert cache.attrs["version"] == "1.0"
+
+
+def test_schema_violation_named(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    meta = json.loads((path / "zarr.json").read_text())
+    meta["attributes"]["priorbake"]["scene"]["num_views"] = 0
+    meta.pop("consolidated_metadata", None)
+    (path / "zarr.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError) as err:
+        open_cache(path)
+    assert (
+        str(err.value)
+        == f"{path}: attribute scene.num_views: 0 is less than the minimum of 1 (schemas/cache-1.json)"
+    )
+
+
+def test_not_a_cache(tmp_path):
+    with pytest.raises(InputError) as err:
+        open_cache(tmp_path / "nothing.zarr")
+    assert (
+        str(err.value)
+        == f"{tmp_path / 'nothing.zarr'}: no cache there; run `priorbake run` first or check the path"
+    )
+    zarr.open_group(str(tmp_path / "other.zarr"), mode="w", zarr_format=3)
+    with pytest.raises(VersionError, match="not a priorbake cache"):
+        open_cache(tmp_path / "other.zarr")
+
+
+def test_unknown_prior_lists_what_exists(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    with pytest.raises(InputError) as err:
+        open_cache(path).prior("vggt")
+    assert (
+        str(err.value)
+        == f"{path}: no prior 'vggt' (the cache has: p); bake it with `priorbake run --model vggt`"
+    )
+
+
+def test_consolidated_after_finish_and_dropped_while_writing(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    assert "consolidated_metadata" in json.loads((path / "zarr.json").read_text())
+    with CacheWriter(path, scene):
+        assert json.loads((path / "zarr.json").read_text()).get("consolidated_metadata") is None
+
+
+def test_live_lock_refused(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        host = socket.gethostname()
+        (path / LOCK_NAME).write_text(json.dumps({"pid": holder.pid, "host": host}))
+        with pytest.raises(CacheLockedError) as err, CacheWriter(path, scene):
+            pass
+        assert str(err.value) == (
+            f"{path}: locked by a running priorbake (pid {holder.pid} on {host}); wait for it to finish or stop it"
+        )
+        assert (path / LOCK_NAME).exists()  # the holder's lock is left alone
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_stale_lock_reported_and_taken_over(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (path / LOCK_NAME).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname()}))
+    with CacheWriter(path, scene) as cw:
+        assert cw.notes == [
+            f"took over a stale lock {path / LOCK_NAME} (pid {dead.pid} on {socket.gethostname()} is not running)"
+        ]
+        assert json.loads((path / LOCK_NAME).read_text())["pid"] == os.getpid()
+    assert not (path / LOCK_NAME).exists()
+
+
+def test_lock_from_other_host_refused(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    (path / LOCK_NAME).write_text(json.dumps({"pid": 1, "host": "elsewhere"}))
+    with pytest.raises(CacheLockedError) as err, CacheWriter(path, scene):
+        pass
+    assert str(err.value) == (
+        f"{path}: locked by pid 1 on host elsewhere; if no priorbake runs there any more, delete {path / LOCK_NAME}"
+    )
+
+
+def test_failed_views_recorded(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", ATTRS, has_confidence=True)
+        pw.mark_failed(1, "model output depth has NaN")
+        pw.finish()
+    prior = open_cache(path).prior("p")
+    assert prior.attrs["failed"] == {"0001.png": "model output depth has NaN"}
+    assert prior.attrs["status"] == "partial"
+
+
+def test_status_command(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    runner = CliRunner()
+    assert runner.invoke(main, ["status", str(path), "--prior", "p"]).exit_code == 0
+    assert runner.invoke(main, ["status", str(path), "--prior", "q"]).exit_code == 1
+
+
+def test_load_matches_views_and_keeps_stored_dtypes(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    prior = open_cache(path).prior("p")
+    loaded = prior.load(("depth", "confidence", "normal", "depth_model"))
+    for i in range(3):
+        view = prior[i]
+        np.testing.assert_array_equal(loaded["depth"][i], view.depth)
+        np.testing.assert_array_equal(loaded["normal"][i], view.normal)
+        assert loaded["confidence"][i].dtype == np.float32
+    stored = prior.load(("confidence", "normal"), views=["0001.png"], dtype=None)
+    assert stored["confidence"][0].dtype == np.float16 and stored["confidence"][0].shape == (4, 5)
+    assert stored["normal"][0].shape == (4, 5, 3)
+    with pytest.raises(InputError, match="load: unknown map 'colour'"):
+        prior.load(("colour",))
+
+
+def test_unwritten_view_reads_as_nan(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", ATTRS, has_confidence=False)
+        pw.write_view(
+            0, **{k: v for k, v in maps_for(scene.views[0], 0).items() if "conf" not in k}
+        )
+    prior = open_cache(path).prior("p")
+    assert not prior[1].done and np.isnan(prior[1].depth).all()
+    assert prior.load(("depth", "confidence"))["confidence"] == [None, None, None]
+
+
+@pytest.mark.parametrize(
+    "dtype, trailing",
+    [("float32", (6, 8)), ("float16", (6, 8, 3)), ("float64", (3,)), ("bool", ())],
+)
+def test_direct_chunks_are_byte_identical_to_zarr(tmp_path, dtype, trailing):
+    from priorbake.cache.store import ChunkReader, ChunkWriter, compressors
+
+    fill = False if dtype == "bool" else np.nan
+    arr = zarr.create_array(
+        str(tmp_path / "a"),
+        shape=(2, *trailing),
+        chunks=(1, *trailing),
+        dtype=dtype,
+        compressors=compressors(dtype),
+        fill_value=fill,
+    )
+    data = (
+        (np.random.default_rng(0).random(trailing) > 0.5)
+        if dtype == "bool"
+        else np.random.default_rng(0).random(trailing).astype(dtype)
+    )
+    arr[0] = data
+    writer = ChunkWriter(arr)
+    assert writer.supported
+    writer.write(1, data)
+    assert writer.path(1).read_bytes() == writer.path(0).read_bytes()
+    np.testing.assert_array_equal(arr[1], data)
+    np.testing.assert_array_equal(ChunkReader(arr).read(1), np.asarray(data).reshape(trailing))
+
+
+def test_as_float32_is_exact_for_every_float16():
+    from priorbake.cache.store import as_float32
+
+    every = np.arange(2**16, dtype=np.uint16).view(np.float16)  # all values: NaN, inf, subnormals
+    grid = every.reshape(256, 256)
+    np.testing.assert_array_equal(as_float32(grid), grid.astype(np.float32))
+    rgb = every[: 64 * 64 * 3].reshape(64, 64, 3)[:50, :40]  # a padded, strided view
+    np.testing.assert_array_equal(as_float32(rgb), rgb.astype(np.float32))
+
+
+def test_done_flags_read_from_chunk_files_match_zarr(tmp_path, scene):
+    from priorbake.cache.store import read_flags
+
+    path = tmp_path / "c.zarr"
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", ATTRS, has_confidence=True)
+        pw.write_view(2, **maps_for(scene.views[2], 2))
+        zarr_done = zarr.open_group(str(path), mode="r")["priors/p/done"]
+        assert (
+            read_flags(zarr_done).tolist()
+            == np.asarray(zarr_done[...]).tolist()
+            == [False, False, True]
+        )
+        assert pw.done.tolist() == [False, False, True]

@@ -1,0 +1,35 @@
+"""`priorbake demo`: the whole job on a generated scene, with the issue's targets."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+from click.testing import CliRunner
+
+from priorbake.cli import main
+
+
+def test_demo_meets_its_targets(tmp_path):
+    out = tmp_path / "demo"
+    result = CliRunner().invoke(main, ["demo", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "eval.json").read_text())
+    scene = report["summary"]["planesweep"]
+    # Targets of issue 6, on confident pixels (C > 0.5).
+    assert scene["confident_fraction"] >= 0.5
+    assert scene["abs_rel_confident"] <= 0.03
+    assert scene["normal_median_confident"] <= 15.0
+    assert scene["ause"] <= 0.5 * scene["ause_random"]
+    assert "missed" not in result.output and result.output.count("(met)") == 4
+    assert cv2.imread(str(out / "preview.png")) is not None
+    assert cv2.imread(str(out / "sparsification.png")) is not None
+
+
+def test_demo_bad_size():
+    result = CliRunner().invoke(main, ["demo", "--size", "big"])
+    assert result.exit_code == 2
+    assert (
+        result.output.strip().splitlines()[-1]
+        == "Error: --size 'big': expected WIDTHxHEIGHT, e.g. 320x240"
+    )

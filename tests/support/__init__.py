@@ -1,0 +1,1 @@
+"""What the tests share: tiny ONNX graphs built with the onnx package, and scenes on disk."""
