@@ -1,103 +1,391 @@
-"""`priorbake run` against the time spent inside session.run, and its peak memory.
+"""`priorbake run` of a monocular model, as a whole process, against a plain onnxruntime script.
 
-1. Overhead: a compute-bound stand-in with the Depth-Anything V2 contract
-   (dynamic input, long side 518; a few real 3x3 convolutions, so that the
-   model dominates as it does with real weights) bakes a COLMAP scene of
-   640x480 images. Wall time of the whole bake (decode, model, alignment,
-   normals, zarr writes) is compared with the seconds inside session.run of
-   the same bake. Target: <= 1.10.
-2. Memory: the same bake, with a cheap model, of a 20-view and a 120-view
-   scene, each in its own process; peak RSS is compared. Target: the larger
-   scene peaks at most 1.10 x the smaller (memory does not grow with views).
+1. Overhead. A compute-bound stand-in with the Depth-Anything V2 contract
+   (dynamic input, short side 518; real 3x3 convolutions, 0.5-1 s a view
+   here, so that the model dominates as it does with real weights) bakes a
+   COLMAP scene of about 1 MP images with ``priorbake run`` in its own
+   process. The floor is a plain script in its own process that opens the
+   same ONNX file with onnxruntime and runs it once per view on inputs of the
+   same shapes (bench/_process.py). They alternate; the medians of the
+   per-pair wall and CPU ratios are printed. Target: <= 1.10.
+   The model's own time inside the bake (the CLI's "s in the model") against
+   the same runs alone (the floor script's time inside session.run): target
+   <= 1.03.
+2. CPU outside the model. The same scene with a trivial model (one affine
+   map of a channel), baked in this process under a per-thread CPU profiler
+   (cProfile with time.thread_time in the main, decode and writer threads):
+   per-step CPU in ms per view and per megapixel. Target: <= 40 ms per MP per
+   view in total. The whole-process CPU of ``priorbake run`` minus that of the
+   floor script with the same trivial model is printed beside it (it also
+   counts the fixed cost of imports and of opening the store).
+3. Import time of ``load_model`` in a fresh process (``-X importtime``: the
+   slowest top-level imports).
+4. Memory: peak RSS of a 120-view and a 20-view bake (cheap model, 640x480),
+   each in its own process. Target: <= 1.10 (memory does not grow with views).
 
-    .venv/bin/python bench/bench_bake.py [--views 16]
+    .venv/bin/python bench/bench_bake.py [--views 24] [--size 1152x864] [--pairs 3]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import cProfile
+import pstats
+import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout
+sys.path.insert(0, str(ROOT / "bench"))
 
-from tests.onnx_builders import conv_standin, da2_model  # noqa: E402
-from tests.scenes import write_colmap_scene  # noqa: E402
+from _process import alternate, env_with, floor_command, json_line, run_timed  # noqa: E402
 
 from priorbake.bake.pipeline import bake  # noqa: E402
 from priorbake.models.registry import load_model  # noqa: E402
 from priorbake.scene import load_scene  # noqa: E402
+from tests.support.onnx_builders import conv_standin, da2_model  # noqa: E402
+from tests.support.scenes import write_colmap_scene  # noqa: E402
 
 
-def overhead(tmp: Path, views: int) -> dict:
-    write_colmap_scene(tmp / "scene", n_views=views, size=(640, 480), n_points=300)
-    weights = tmp / "standin.onnx"
-    conv_standin(weights)
-    scene = load_scene(str(tmp / "scene"))
+def input_shapes(scene_dir: Path, weights: Path) -> list[list[int]]:
+    """The (1, 3, h, w) input the bake feeds each view, as the spec's size rule gives it."""
+    scene = load_scene(str(scene_dir))
     model = load_model("depth-anything-v2", weights=weights)
-    started = time.perf_counter()
-    summary = bake(scene, model, tmp / "cache.zarr")
-    wall = time.perf_counter() - started
+    shapes = []
+    for v in scene.views:
+        w, h = model.input_plan(v.size).net_size
+        shapes.append([1, 3, h, w])
+    return shapes
+
+
+def bake_command(scene: Path, weights: Path, cache: Path) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "priorbake",
+        "run",
+        "--model",
+        "depth-anything-v2",
+        "--weights",
+        str(weights),
+        "--scene",
+        str(scene),
+        "--cache-dir",
+        str(cache),
+        "--device",
+        "cpu",
+    ]
+
+
+def in_model_seconds(stdout: str) -> float:
+    import re
+
+    found = re.search(r"([0-9.]+) s in the model", stdout)
+    if not found:
+        raise ValueError(f"no 's in the model' in the bake's output:\n{stdout}")
+    return float(found.group(1))
+
+
+def overhead(tmp: Path, scene: Path, weights: Path, pairs: int) -> dict:
+    shapes = input_shapes(scene, weights)
+    cache = tmp / "cache"
+    env = env_with(str(ROOT))
+    res = alternate(
+        pairs,
+        measured=lambda: run_timed(bake_command(scene, weights, cache), env=env),
+        floor=lambda: run_timed(floor_command(str(weights), "image", shapes), env=env),
+        before=lambda: shutil.rmtree(cache, ignore_errors=True),
+    )
+    inside = [in_model_seconds(m.stdout) for m in res["measured"]]
+    alone = [json_line(f.stdout)["session_run_s"] for f in res["floor"]]
+    res["model_ratios"] = [a / b for a, b in zip(inside, alone, strict=True)]
+    res["per_view_s"] = [b / len(shapes) for b in alone]
+    res["shape"] = shapes[0]
+    return res
+
+
+# --------------------------------------------------------------------------- CPU profile
+
+#: step -> the functions whose inclusive CPU it is, (file suffix, function name)
+_STEPS = {
+    "decode (imdecode, to float)": [("scene/images.py", "load_image")],
+    "pre-process (resize to 518, normalise)": [("models/preprocess.py", "make_tensor")],
+    "session.run (main thread only)": [("models/onnx.py", "run")],
+    "output to view size": [("models/preprocess.py", "crop_to_view")],
+    "checks (NaN, Inf)": [("bake/align.py", "check_prediction")],
+    "fit (sparse alignment)": [("bake/align.py", "align_to_sparse")],
+    "confidence": [("geometry/confidence.py", "normalize_confidence")],
+    "normals": [
+        ("geometry/normals.py", "normals_from_depth"),
+        ("geometry/normals.py", "orient_normals"),
+    ],
+    "pad + encode + write chunks": [("cache/writer.py", "write_view")],
+}
+
+
+_BLOCKING = (
+    "'get' of '_queue",
+    "'poll' of 'select",
+    "'acquire' of '_thread",
+    "sleep",
+    "'join'",
+    "'wait'",
+    "onnxruntime_pybind11_state.run",
+)
+
+
+def _inclusive(stats: pstats.Stats, suffix: str, name: str) -> float:
+    total = 0.0
+    for (file, _, func), (_, _, _, ct, _) in stats.stats.items():
+        if func == name and file.replace("\\", "/").endswith(suffix):
+            total += ct
+    return total
+
+
+def _builtin(stats: pstats.Stats, needle: str) -> float:
+    return sum(ct for (_, _, func), (_, _, _, ct, _) in stats.stats.items() if needle in func)
+
+
+def profile_bake(scene_dir: Path, weights: Path, cache: Path) -> dict:
+    """Bake in this process with every Python thread profiled on its own CPU clock."""
+    profiles: list[cProfile.Profile] = []
+    lock = threading.Lock()
+
+    def start_thread_profile(*_):
+        sys.setprofile(None)
+        p = cProfile.Profile(time.thread_time)
+        with lock:
+            profiles.append(p)
+        p.enable()
+
+    scene = load_scene(str(scene_dir))
+    model = load_model("depth-anything-v2", weights=weights, device="cpu")
+    threading.setprofile(start_thread_profile)
+    main = cProfile.Profile(time.thread_time)
+    cpu0 = time.process_time()
+    wall0 = time.perf_counter()
+    main.enable()
+    try:
+        summary = bake(scene, model, cache)
+    finally:
+        main.disable()
+        threading.setprofile(None)
+    wall = time.perf_counter() - wall0
+    cpu = time.process_time() - cpu0
+    stats = pstats.Stats(main)
+    for p in profiles:
+        stats.add(p)
+    steps = {k: sum(_inclusive(stats, s, f) for s, f in fs) for k, fs in _STEPS.items()}
+    encode = _builtin(stats, "'encode' of 'numcodecs.blosc.Blosc'")
+    writes = _builtin(stats, "'write' of '_io") + _builtin(stats, "replace")
+    steps["  of which Blosc encode"] = encode
+    steps["  of which file writes"] = writes
+    # Blocking calls (queue waits, the event loop's poll) are not work; with a
+    # CPU clock they should be ~0 but the profiler's own bookkeeping is not.
+    profiled = sum(
+        tt
+        for (_, _, func), (_, _, tt, _, _) in stats.stats.items()
+        if not any(b in func for b in _BLOCKING)
+    )
     return {
-        "views": views,
+        "summary": summary,
+        "steps": steps,
+        "profiled_s": profiled,
+        "cpu_s": cpu,
         "wall_s": wall,
-        "session_run_s": summary.seconds_in_model,
-        "ratio": wall / summary.seconds_in_model,
+        "views": len(scene.views),
+        "mp": scene.views[0].size[0] * scene.views[0].size[1] / 1e6,
     }
 
 
-def peak_child(views: int, tmp: Path) -> dict:
-    code = f"""
+def cpu_outside(tmp: Path, scene: Path, pairs: int) -> dict:
+    trivial = tmp / "trivial.onnx"
+    da2_model(trivial)
+    prof = profile_bake(scene, trivial, tmp / "profiled")
+    shapes = input_shapes(scene, trivial)
+    cache = tmp / "cache-trivial"
+    env = env_with(str(ROOT))
+    res = alternate(
+        pairs,
+        measured=lambda: run_timed(bake_command(scene, trivial, cache), env=env),
+        floor=lambda: run_timed(floor_command(str(trivial), "image", shapes), env=env),
+        before=lambda: shutil.rmtree(cache, ignore_errors=True),
+    )
+    res["profile"] = prof
+    return res
+
+
+# --------------------------------------------------------------------------- imports
+
+_IMPORT_SCRIPT = """
+import json, sys, time
+t0 = time.perf_counter()
+from priorbake.models.registry import load_model
+model = load_model("depth-anything-v2", weights=sys.argv[1], device="cpu")
+t1 = time.perf_counter()
+print(json.dumps({"load_model_s": t1 - t0, "heavy": sorted(
+    m for m in ("zarr", "pycolmap", "rich", "jsonschema", "cv2", "onnx", "click", "scipy")
+    if m in sys.modules)}))
+"""
+
+
+def import_time(weights: Path) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-X", "importtime", "-c", _IMPORT_SCRIPT, str(weights)],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=env_with(str(ROOT)),
+    )
+    top: dict[str, int] = {}
+    for line in out.stderr.splitlines():
+        if not line.startswith("import time:") or "|" not in line:
+            continue
+        parts = line.split("|")
+        try:
+            cumulative = int(parts[1])
+        except ValueError:
+            continue
+        name = parts[2].rstrip()
+        if not name.startswith("  ") and name.strip():  # a top-level import
+            root = name.strip().split(".")[0]
+            top[root] = top.get(root, 0) + cumulative
+    result = json_line(out.stdout)
+    result["top"] = sorted(top.items(), key=lambda kv: -kv[1])[:8]
+    return result
+
+
+# --------------------------------------------------------------------------- memory
+
+_MEMORY_CHILD = """
 import json, sys
-sys.path.insert(0, {str(ROOT)!r})
+sys.path.insert(0, {root!r})
 from pathlib import Path
 from priorbake.bake.pipeline import bake
 from priorbake.models.registry import load_model
 from priorbake.scene import load_scene
-tmp = Path({str(tmp)!r})
+tmp = Path({tmp!r})
 scene = load_scene(str(tmp / "scene{views}"))
 s = bake(scene, load_model("depth-anything-v2", weights=tmp / "da2.onnx"), tmp / "c{views}.zarr")
 # VmHWM is this process's own peak; ru_maxrss would include the parent's at fork.
 hwm = [line for line in open("/proc/self/status") if line.startswith("VmHWM")][0]
 print(json.dumps({{"views": {views}, "written": s.written, "peak_kib": int(hwm.split()[1])}}))
 """
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def memory(tmp: Path, small: int, large: int) -> dict:
     da2_model(tmp / "da2.onnx")
+    peaks = []
     for n in (small, large):
         write_colmap_scene(tmp / f"scene{n}", n_views=n, size=(640, 480), n_points=200)
-    a, b = peak_child(small, tmp), peak_child(large, tmp)
-    return {"small": a, "large": b, "ratio": b["peak_kib"] / a["peak_kib"]}
+        code = _MEMORY_CHILD.format(root=str(ROOT), tmp=str(tmp), views=n)
+        out = subprocess.run(
+            [sys.executable, "-c", code], check=True, capture_output=True, text=True
+        )
+        peaks.append(json_line(out.stdout))
+    return {
+        "small": peaks[0],
+        "large": peaks[1],
+        "ratio": peaks[1]["peak_kib"] / peaks[0]["peak_kib"],
+    }
+
+
+def _span(values, fmt="{:.3f}") -> str:
+    lo, hi = min(values), max(values)
+    return fmt.format(lo) if lo == hi else f"{fmt.format(lo)}-{fmt.format(hi)}"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--views", type=int, default=16)
+    parser.add_argument("--views", type=int, default=24)
+    parser.add_argument("--size", default="1152x864")
+    parser.add_argument("--pairs", type=int, default=3)
+    parser.add_argument("--channels", type=int, default=32, help="stand-in hidden channels")
+    parser.add_argument("--layers", type=int, default=9, help="stand-in convolutions")
     parser.add_argument("--small", type=int, default=20)
     parser.add_argument("--large", type=int, default=120)
+    parser.add_argument("--skip", default="", help="comma list of: overhead,cpu,imports,memory")
     args = parser.parse_args()
+    skip = set(filter(None, args.skip.split(",")))
+    size = tuple(int(v) for v in args.size.split("x"))
+    mp = size[0] * size[1] / 1e6
     with tempfile.TemporaryDirectory() as tmp:
-        o = overhead(Path(tmp) / "o", args.views)
-    print(
-        f"bake overhead: {o['views']} views 640x480, wall {o['wall_s']:.2f} s, inside session.run "
-        f"{o['session_run_s']:.2f} s, ratio {o['ratio']:.3f} (target <= 1.10)"
-    )
-    with tempfile.TemporaryDirectory() as tmp:
-        (Path(tmp) / "m").mkdir()
-        m = memory(Path(tmp) / "m", args.small, args.large)
-    print(
-        f"bake peak RSS: {m['small']['views']} views {m['small']['peak_kib'] / 1024:.0f} MiB, "
-        f"{m['large']['views']} views {m['large']['peak_kib'] / 1024:.0f} MiB, ratio {m['ratio']:.3f} "
-        f"(target <= 1.10: memory does not grow with the number of views)"
-    )
+        tmp = Path(tmp)
+        scene = tmp / "scene"
+        t0 = time.perf_counter()
+        write_colmap_scene(scene, n_views=args.views, size=size, n_points=400)
+        print(
+            f"scene: {args.views} views {size[0]}x{size[1]} ({mp:.2f} MP), written in "
+            f"{time.perf_counter() - t0:.1f} s"
+        )
+        if "overhead" not in skip:
+            weights = tmp / "standin.onnx"
+            conv_standin(weights, width=args.channels, layers=args.layers)
+            o = overhead(tmp, scene, weights, args.pairs)
+            walls = [m.wall_s for m in o["measured"]]
+            floors = [f.wall_s for f in o["floor"]]
+            print(
+                f"bake / plain session-plus-runs script, {o['shape']} input, "
+                f"{_span(o['per_view_s'], '{:.2f}')} s a view alone, {args.pairs} alternating pairs:\n"
+                f"  wall {_span(walls, '{:.1f}')} s vs {_span(floors, '{:.1f}')} s: ratio median "
+                f"{o['wall_ratio']:.3f} (pairs {_span(o['wall_ratios'])}) (target <= 1.10)\n"
+                f"  CPU ratio median {o['cpu_ratio']:.3f} (pairs {_span(o['cpu_ratios'])})\n"
+                f"  model's time inside the bake / the same runs alone: median "
+                f"{sorted(o['model_ratios'])[len(o['model_ratios']) // 2]:.3f} "
+                f"(pairs {_span(o['model_ratios'])}) (target <= 1.03)"
+            )
+        if "cpu" not in skip:
+            c = cpu_outside(tmp, scene, args.pairs)
+            p = c["profile"]
+            per = 1000.0 / p["views"]
+            print(
+                f"CPU outside the model, trivial model, in-process profile (thread CPU), "
+                f"{p['views']} views of {p['mp']:.2f} MP:"
+            )
+            outside = 0.0
+            for step, seconds in p["steps"].items():
+                line = f"  {step:42s} {seconds * per:7.1f} ms/view {seconds * per / p['mp']:7.1f} ms/MP"
+                print(line)
+                if not step.startswith(" ") and not step.startswith("session.run"):
+                    outside += seconds
+            rest = p["profiled_s"] - outside
+            print(f"  {'everything else (store, attrs, threads)':42s} {rest * per:7.1f} ms/view")
+            total = p["profiled_s"] * per
+            print(
+                f"  total outside session.run: {total:.1f} ms/view = {total / p['mp']:.1f} ms/MP "
+                f"per view (target <= 40)"
+            )
+            extra = [
+                (m.cpu_s - f.cpu_s) * 1000 / p["views"]
+                for m, f in zip(c["measured"], c["floor"], strict=True)
+            ]
+            print(
+                f"  whole process, `priorbake run` CPU - plain script CPU: {_span(extra, '{:.0f}')} "
+                f"ms/view = {_span([e / p['mp'] for e in extra], '{:.0f}')} ms/MP (with imports and "
+                f"store creation, {p['views']} views)"
+            )
+        if "imports" not in skip:
+            trivial = tmp / "trivial.onnx"
+            da2_model(trivial)
+            runs = [import_time(trivial) for _ in range(3)]
+            print(
+                f"load_model in a fresh process: {_span([r['load_model_s'] for r in runs], '{:.2f}')} s; "
+                f"heavy modules loaded: {', '.join(runs[0]['heavy']) or 'none'}; slowest imports: "
+                + ", ".join(f"{k} {v / 1000:.0f} ms" for k, v in runs[0]["top"][:6])
+            )
+    if "memory" not in skip:
+        with tempfile.TemporaryDirectory() as tmp:
+            m = memory(Path(tmp), args.small, args.large)
+        print(
+            f"bake peak RSS: {m['small']['views']} views {m['small']['peak_kib'] / 1024:.0f} MiB, "
+            f"{m['large']['views']} views {m['large']['peak_kib'] / 1024:.0f} MiB, ratio "
+            f"{m['ratio']:.3f} (target <= 1.10: memory does not grow with the number of views)"
+        )
 
 
 if __name__ == "__main__":

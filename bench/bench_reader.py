@@ -1,21 +1,27 @@
-"""Trainers' read path: the cache against per-view .npy files, side by side.
+"""Trainers' read path: the cache against per-view .npy and CMGS-style .pt files, side by side.
 
-A 49-view 1600x1200 scene's depth (float32), confidence and normals is
-written twice: as a priorbake cache (depth float32, confidence and normals
-float16, Blosc-compressed, one chunk per view) and as what trainers read
-today, three float32 .npy files per view. Then every view's three maps are
-loaded, both ways, alternating, with the files evicted from the page cache
-before each cold pass (posix_fadvise DONTNEED: a trainer starting on a
-scene it has not read since the bake) and kept for the warm passes.
+A scene's depth (float32), confidence and normals is written three ways: as a
+priorbake cache (depth float32, confidence and normals float16, one chunk per
+view, Blosc + crc32c), as per-view float32 ``.npy`` files (what trainers read
+today) and as per-view ``torch.save`` files of (1, H, W) float32 tensors
+(ConfidenceMattersGS's ``_depth.pt`` / ``_conf.pt``; normals as (3, H, W)).
+Then every view's three maps are loaded, each way, alternating, with the
+files dropped from the page cache before each cold pass
+(``posix_fadvise(DONTNEED)`` on every file: a trainer starting on a scene it
+has not read since the bake) and kept for the warm passes.
 
-Targets: the cache loads at least as fast as the .npy files (time ratio
-<= 1.0) at no more than 0.55 x their bytes.
+The maps are what a model writes: fields computed at the model's resolution
+(518 on the short side) with smooth surfaces and depth edges, upsampled
+bilinearly to the view's size, as the bake does; depth from disparity,
+normals from that depth, confidence lower at edges. One view in seven is
+smaller (1600x1064), so the cache holds NaN padding between views of
+different sizes.
 
-The maps are smooth fields with model-like noise in the low bits, NaN
-outside a foreground mask, and normals from the depth, so compression sees
-what a real prior gives it rather than constant or random data.
+Targets: the cache loads at least as fast as the .npy and .pt files, cold
+and warm (time ratio <= 1.0), at no more than 0.55 x their bytes.
+``--sweep`` also compares codecs and decode threads (what chose the default).
 
-    .venv/bin/python bench/bench_reader.py [--views 49] [--repeats 3]
+    .venv/bin/python bench/bench_reader.py [--views 49] [--repeats 3] [--sweep]
 """
 
 from __future__ import annotations
@@ -28,16 +34,24 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
 import priorbake  # noqa: E402
+import priorbake.cache.writer as writer_module  # noqa: E402
 from priorbake.cache.writer import CacheWriter  # noqa: E402
-from priorbake.geometry.normals import normals_from_depth
+from priorbake.geometry.normals import normals_from_depth  # noqa: E402
 from priorbake.scene.types import Scene, View  # noqa: E402
 
+try:
+    import torch
+except ImportError:  # the .pt comparison and load(device=) need the torch extra
+    torch = None
+
 W, H = 1600, 1200
+SMALL = (1600, 1064)
 ATTRS = {
     "model": "bench",
     "kind": "multiview",
@@ -52,18 +66,34 @@ ATTRS = {
 }
 
 
-def maps(i: int, K: np.ndarray):
+def size_of(i: int) -> tuple[int, int]:
+    return SMALL if i % 7 == 3 else (W, H)
+
+
+def model_maps(i: int, size: tuple[int, int], K: np.ndarray):
+    """Depth, confidence, normals as a bake writes them for view ``i``."""
+    w, h = size
+    mh = 518
+    mw = int(round(w * mh / h / 14)) * 14
     rng = np.random.default_rng(i)
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    phase = i * 0.37
-    depth = 2.0 + 0.4 * np.sin(xx / 310 + phase) * np.cos(yy / 270) + 0.0002 * xx
-    inside = np.hypot(xx - W / 2, yy - H / 2) < 0.45 * W
-    depth = np.where(inside, depth * (1 + 2e-4 * rng.standard_normal((H, W))), np.nan).astype(
-        np.float32
-    )
-    conf = np.where(
-        inside, 1 / (1 + np.exp(-np.sin(xx / 90 + phase) - np.cos(yy / 120))), 0
-    ).astype(np.float32)
+    yy, xx = np.mgrid[0:mh, 0:mw].astype(np.float32)
+    # disparity of a tilted ground plane and a few objects in front of it
+    disp = 0.25 + 0.35 * yy / mh + 0.03 * np.sin(xx / 37 + i) * np.cos(yy / 29)
+    edge = np.zeros((mh, mw), np.float32)
+    for _ in range(4):
+        cx, cy = rng.uniform(0.1, 0.9) * mw, rng.uniform(0.2, 0.9) * mh
+        rx, ry = rng.uniform(30, 120), rng.uniform(30, 120)
+        inside = ((xx - cx) / rx) ** 2 + ((yy - cy) / ry) ** 2 < 1
+        near = rng.uniform(0.7, 1.2) + 0.1 * np.cos((xx - cx) / rx * 1.5)
+        disp = np.where(inside, near, disp)
+        edge = np.maximum(edge, np.abs(cv2.Laplacian(inside.astype(np.float32), cv2.CV_32F)))
+    disp = disp + rng.normal(0, 2e-3, disp.shape).astype(np.float32)  # a network's fine noise
+    logit = 2.0 - 6.0 * cv2.GaussianBlur(edge, (9, 9), 3) + 0.5 * np.sin(xx / 50)
+    disp = cv2.resize(disp.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    logit = cv2.resize(logit.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    depth = (1.0 / (0.8 * disp + 0.05)).astype(np.float32)
+    conf = 1.0 / (1.0 + np.exp(-logit))
+    conf = ((conf - conf.min()) / (conf.max() - conf.min())).astype(np.float32)
     normal = normals_from_depth(depth, K)
     return depth, conf, normal
 
@@ -81,49 +111,65 @@ def files_under(root: Path) -> list[str]:
     return [os.path.join(r, f) for r, _, fs in os.walk(root) for f in fs]
 
 
-def build(tmp: Path, n: int) -> tuple[Path, Path]:
-    K = np.array([[1400.0, 0, W / 2], [0, 1400.0, H / 2], [0, 0, 1]])
+def bench_scene(tmp: Path, n: int) -> Scene:
     views = []
     for i in range(n):
+        w, h = size_of(i)
+        K = np.array([[1400.0 * w / W, 0, w / 2], [0, 1400.0 * w / W, h / 2], [0, 0, 1]])
         img = tmp / "images" / f"{i:04d}.png"
         img.parent.mkdir(parents=True, exist_ok=True)
         img.write_bytes(b"0")
         cfw = np.hstack([np.eye(3), [[0.1 * i], [0], [0]]])
-        views.append(View(name=img.name, image_path=img, size=(W, H), K=K, cam_from_world=cfw))
-    scene = Scene(
+        views.append(View(name=img.name, image_path=img, size=(w, h), K=K, cam_from_world=cfw))
+    return Scene(
         id="bench/reader", layout="colmap", root=tmp, image_dir=tmp / "images", views=views
     )
-    cache, npy = tmp / "cache.zarr", tmp / "npy"
+
+
+def write_cache(path: Path, scene: Scene, all_maps, compressors=None) -> None:
+    original = writer_module.compressors
+    if compressors is not None:
+        writer_module.compressors = compressors
+    try:
+        with CacheWriter(path, scene) as cw:
+            pw = cw.prior("bench", ATTRS, has_confidence=True)
+            for i, (depth, conf, normal) in enumerate(all_maps):
+                pw.write_view(
+                    i, depth=depth, confidence=conf, normal=normal, alignment=(1.0, 0.0, 0.0)
+                )
+            pw.finish()
+            cw.finish()
+    finally:
+        writer_module.compressors = original
+
+
+def write_files(npy: Path, pt: Path | None, all_maps) -> None:
     npy.mkdir()
-    with CacheWriter(cache, scene) as cw:
-        pw = cw.prior("bench", ATTRS, has_confidence=True)
-        for i in range(n):
-            depth, conf, normal = maps(i, K)
-            pw.write_view(
-                i,
-                depth=depth,
-                depth_model=None,
-                confidence=conf,
-                normal=normal,
-                alignment=(1.0, 0.0, 0.0),
-            )
-            np.save(npy / f"{i:04d}_depth.npy", depth)
-            np.save(npy / f"{i:04d}_conf.npy", conf)
-            np.save(npy / f"{i:04d}_normal.npy", normal)
-        pw.finish()
-        cw.finish()
-    return cache, npy
+    if pt is not None:
+        pt.mkdir()
+    for i, (depth, conf, normal) in enumerate(all_maps):
+        np.save(npy / f"{i:04d}_depth.npy", depth)
+        np.save(npy / f"{i:04d}_conf.npy", conf)
+        np.save(npy / f"{i:04d}_normal.npy", normal)
+        if pt is not None:
+            torch.save(torch.from_numpy(depth[None].copy()), pt / f"{i:04d}_depth.pt")
+            torch.save(torch.from_numpy(conf[None].copy()), pt / f"{i:04d}_conf.pt")
+            normal_chw = np.ascontiguousarray(normal.transpose(2, 0, 1))
+            torch.save(torch.from_numpy(normal_chw), pt / f"{i:04d}_normal.pt")
+
+
+_KEYS = ("depth", "conf", "normal")
 
 
 def read_npy(npy: Path, n: int) -> int:
-    total = 0
-    for i in range(n):
-        for key in ("depth", "conf", "normal"):
-            total += np.load(npy / f"{i:04d}_{key}.npy").size
-    return total
+    return sum(np.load(npy / f"{i:04d}_{k}.npy").size for i in range(n) for k in _KEYS)
 
 
-def read_cache(cache: Path, n: int) -> int:
+def read_pt(pt: Path, n: int) -> int:
+    return sum(torch.load(pt / f"{i:04d}_{k}.pt").numel() for i in range(n) for k in _KEYS)
+
+
+def read_views(cache: Path, n: int) -> int:
     prior = priorbake.open_cache(cache).prior("bench")
     total = 0
     for i in range(n):
@@ -132,9 +178,11 @@ def read_cache(cache: Path, n: int) -> int:
     return total
 
 
-def read_cache_bulk(cache: Path, n: int, dtype=np.float32) -> int:
+def read_load(cache: Path, n: int, threads=None, device=None) -> int:
     prior = priorbake.open_cache(cache).prior("bench")
-    loaded = prior.load(("depth", "confidence", "normal"), dtype=dtype)
+    loaded = prior.load(("depth", "confidence", "normal"), threads=threads, device=device)
+    if device is not None:
+        return sum(t.numel() for key in loaded for t in loaded[key])
     return sum(a.size for key in loaded for a in loaded[key])
 
 
@@ -146,55 +194,116 @@ def timed(fn, *args, cold_files=None) -> float:
     return time.perf_counter() - started
 
 
+def blosc_chain(cname: str, clevel: int, shuffle: str):
+    from zarr.codecs import BloscCodec, Crc32cCodec
+
+    def compressors(dtype: str) -> list:
+        if dtype == "bool":
+            return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle"), Crc32cCodec()]
+        return [BloscCodec(cname=cname, clevel=clevel, shuffle=shuffle), Crc32cCodec()]
+
+    return compressors
+
+
+_CANDIDATES = {
+    "lz4 shuffle": ("lz4", 5, "shuffle"),
+    "lz4 bitshuffle": ("lz4", 5, "bitshuffle"),
+    "zstd-1 shuffle": ("zstd", 1, "shuffle"),
+    "zstd-1 bitshuffle": ("zstd", 1, "bitshuffle"),
+    "blosclz shuffle": ("blosclz", 5, "shuffle"),
+}
+
+
+def prior_bytes(cache: Path) -> int:
+    return sum(os.path.getsize(f) for f in files_under(cache) if "/priors/bench/" in f)
+
+
+def sweep(tmp: Path, scene: Scene, all_maps, n: int, npy_bytes: int, repeats: int) -> None:
+    print("codec sweep (each with crc32c; prior.load(), 4 threads; median of", repeats, "):")
+    for label, (cname, clevel, shuffle) in _CANDIDATES.items():
+        path = tmp / f"sweep-{cname}-{shuffle}.zarr"
+        write_cache(path, scene, all_maps, blosc_chain(cname, clevel, shuffle))
+        os.sync()
+        files = files_under(path)
+        cold = [timed(read_load, path, n, 4, cold_files=files) for _ in range(repeats)]
+        warm = [timed(read_load, path, n, 4) for _ in range(repeats)]
+        print(
+            f"  {label:18s} bytes {prior_bytes(path) / npy_bytes:.3f} x npy | cold "
+            f"{statistics.median(cold):.2f} s | warm {statistics.median(warm):.2f} s"
+        )
+    print("decode threads (the default codec; prior.load(); median of", repeats, "):")
+    path = tmp / "cache.zarr"
+    files = files_under(path)
+    for threads in (1, 2, 4, 8):
+        cold = [timed(read_load, path, n, threads, cold_files=files) for _ in range(repeats)]
+        warm = [timed(read_load, path, n, threads) for _ in range(repeats)]
+        print(
+            f"  {threads} threads: cold {statistics.median(cold):.2f} s | warm "
+            f"{statistics.median(warm):.2f} s"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--views", type=int, default=49)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sweep", action="store_true", help="also compare codecs and threads")
     args = parser.parse_args()
     n = args.views
     with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_TMP")) as tmp:
-        cache, npy = build(Path(tmp), n)
+        tmp = Path(tmp)
+        scene = bench_scene(tmp, n)
+        all_maps = [model_maps(i, v.size, v.K) for i, v in enumerate(scene.views)]
+        cache, npy = tmp / "cache.zarr", tmp / "npy"
+        pt = tmp / "pt" if torch is not None else None
+        write_cache(cache, scene, all_maps)
+        write_files(npy, pt, all_maps)
         os.sync()
+        codecs = priorbake.open_cache(cache).prior("bench").group["depth"].metadata.codecs
         cache_files, npy_files = files_under(cache), files_under(npy)
-        cache_bytes = sum(os.path.getsize(f) for f in cache_files if "/priors/bench/" in f)
+        pt_files = files_under(pt) if pt is not None else []
+        cache_bytes = prior_bytes(cache)
         npy_bytes = sum(os.path.getsize(f) for f in npy_files)
-        assert read_cache(cache, n) == read_npy(npy, n)
-        results = {
-            k: []
-            for k in (
-                "npy cold",
-                "cache cold",
-                "bulk cold",
-                "stored cold",
-                "npy warm",
-                "cache warm",
-                "bulk warm",
-                "stored warm",
-            )
+        pt_bytes = sum(os.path.getsize(f) for f in pt_files)
+        assert read_views(cache, n) == read_npy(npy, n) == read_load(cache, n)
+        ways = {
+            "npy": (read_npy, (npy, n), npy_files),
+            "prior.load()": (read_load, (cache, n), cache_files),
+            "prior[i]": (read_views, (cache, n), cache_files),
         }
+        if torch is not None:
+            ways["pt"] = (read_pt, (pt, n), pt_files)
+            ways["load(device='cpu')"] = (read_load, (cache, n, None, "cpu"), cache_files)
+        results = {(way, mode): [] for way in ways for mode in ("cold", "warm")}
         for _ in range(args.repeats):
-            results["npy cold"].append(timed(read_npy, npy, n, cold_files=npy_files))
-            results["cache cold"].append(timed(read_cache, cache, n, cold_files=cache_files))
-            results["bulk cold"].append(timed(read_cache_bulk, cache, n, cold_files=cache_files))
-            results["stored cold"].append(
-                timed(read_cache_bulk, cache, n, None, cold_files=cache_files)
-            )
-            results["npy warm"].append(timed(read_npy, npy, n))
-            results["cache warm"].append(timed(read_cache, cache, n))
-            results["bulk warm"].append(timed(read_cache_bulk, cache, n))
-            results["stored warm"].append(timed(read_cache_bulk, cache, n, None))
-    med = {k: statistics.median(v) for k, v in results.items()}
-    print(f"{n} views {W}x{H}: depth + confidence + normals, median of {args.repeats}")
-    print(
-        f"bytes: cache {cache_bytes / 2**20:.0f} MiB, npy {npy_bytes / 2**20:.0f} MiB, ratio {cache_bytes / npy_bytes:.3f} (target <= 0.55)"
-    )
-    for mode in ("cold", "warm"):
-        base = med[f"npy {mode}"]
+            for mode in ("cold", "warm"):
+                for way, (fn, fargs, files) in ways.items():
+                    cold = files if mode == "cold" else None
+                    results[(way, mode)].append(timed(fn, *fargs, cold_files=cold))
         print(
-            f"{mode}: npy {base:.2f} s | cache prior[i] {med[f'cache {mode}']:.2f} s (ratio {med[f'cache {mode}'] / base:.2f}) "
-            f"| prior.load() {med[f'bulk {mode}']:.2f} s (ratio {med[f'bulk {mode}'] / base:.2f}) "
-            f"| prior.load(dtype=None) {med[f'stored {mode}']:.2f} s (ratio {med[f'stored {mode}'] / base:.2f}) (target <= 1.0)"
+            f"{n} views {W}x{H} (1 in 7 {SMALL[0]}x{SMALL[1]}): depth + confidence + normals, "
+            f"median of {args.repeats}, {os.cpu_count()} cores"
         )
+        print(f"cache codecs: {' + '.join(type(c).__name__ for c in codecs)} ({codecs[1]})")
+        line = (
+            f"bytes: cache {cache_bytes / 2**20:.0f} MiB, npy {npy_bytes / 2**20:.0f} MiB "
+            f"(ratio {cache_bytes / npy_bytes:.3f})"
+        )
+        if pt_bytes:
+            line += f", pt {pt_bytes / 2**20:.0f} MiB (ratio {cache_bytes / pt_bytes:.3f})"
+        print(line + " (target <= 0.55)")
+        med = {k: statistics.median(v) for k, v in results.items()}
+        for mode in ("cold", "warm"):
+            floors = [f for f in ("npy", "pt") if (f, mode) in med]
+            parts = [f"{f} {med[(f, mode)]:.2f} s" for f in floors]
+            for way in ways:
+                if way in floors:
+                    continue
+                ratios = ", ".join(f"{med[(way, mode)] / med[(f, mode)]:.2f} x {f}" for f in floors)
+                parts.append(f"{way} {med[(way, mode)]:.2f} s ({ratios})")
+            print(f"{mode}: " + " | ".join(parts) + " (target <= 1.0)")
+        if args.sweep:
+            sweep(tmp, scene, all_maps, n, npy_bytes, args.repeats)
 
 
 if __name__ == "__main__":

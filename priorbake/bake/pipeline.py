@@ -10,7 +10,9 @@ model never waits on I/O.
 
 from __future__ import annotations
 
+import os
 import queue
+import sys
 import threading
 import time
 from collections import Counter
@@ -38,6 +40,12 @@ from priorbake.scene.images import LoadedImage, load_image
 from priorbake.scene.types import Scene, View
 
 __all__ = ["BakeSummary", "bake", "prior_attrs", "scale_scene"]
+
+#: How much lower (a nice increment, Linux) the decode and writer threads run than
+#: the model's: on a CPU they share the cores with onnxruntime's threads, and the
+#: model, which everything waits on, should not wait for them
+#: (bench/bench_bake.py measures both). PRIORBAKE_HELPER_NICE=0 turns it off.
+HELPER_NICE = int(os.environ.get("PRIORBAKE_HELPER_NICE", "19"))
 
 _NOTE_UNALIGNED = (
     "not aligned to scene units (no sparse points{sim}): depth and alignment are NaN, "
@@ -108,6 +116,23 @@ def prior_attrs(model: PriorModel) -> dict:
         "normal": {"frame": "opencv_camera", "source": "none"},
         "confidence": {"normalization": "minmax" if model.has_confidence else "none"},
     }
+
+
+def _lower_priority() -> None:
+    """Run the calling thread :data:`HELPER_NICE` below its current priority.
+
+    Linux schedules threads as tasks, so setpriority on the thread's native id
+    changes that thread only (elsewhere the id is not a pid: nothing is done).
+    """
+    if HELPER_NICE <= 0 or not sys.platform.startswith("linux"):
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(
+            os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + HELPER_NICE)
+        )
+    except OSError:  # not permitted here: run at the normal priority
+        pass
 
 
 def _load(view: View, size: tuple[int, int]) -> LoadedImage:
@@ -191,6 +216,7 @@ class _Writer(threading.Thread):
         self.seams: _ContextCheck | None = None
 
     def run(self) -> None:
+        _lower_priority()
         while True:
             item = self.inbox.get()
             if item is None:
@@ -300,7 +326,9 @@ def bake(
     batches = model.plan(scene)
     group_name = name or model.name
     summary = BakeSummary(Path(cache_path), group_name, model.name, total=len(scene.views))
-    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="priorbake-decode") as pool:
+    with ThreadPoolExecutor(
+        max_workers=2, thread_name_prefix="priorbake-decode", initializer=_lower_priority
+    ) as pool:
         # The first pass decodes while the store is opened: it is read-only work,
         # and most bakes start with it (a resumed one drops it unused).
         early = pool.submit(_decode, original, scene, model, batches[0]) if batches else None

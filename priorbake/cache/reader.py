@@ -10,6 +10,7 @@ numpy arrays; a map the prior does not have is None.
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property
 from pathlib import Path
@@ -23,12 +24,51 @@ from priorbake.cache.layout import (
     validate_root_attrs,
 )
 from priorbake.cache.migrate import upgrade
-from priorbake.cache.store import ChunkReader, as_float32, open_group, read_flags
+from priorbake.cache.store import ChunkReader, open_group, read_flags
 from priorbake.errors import InputError
 
-__all__ = ["Cache", "Prior", "PriorView", "open_cache"]
+__all__ = ["READ_THREADS", "Cache", "Prior", "PriorView", "open_cache"]
 
 _MAPS = ("depth", "depth_model", "confidence", "confidence_raw", "normal")
+
+#: Decode threads of :meth:`Prior.load`: one per core (bench/bench_reader.py --sweep:
+#: on 2 cores, 2 threads beat 1 by 1.1-2.2 x cold and warm, 4 and 8 are slower).
+READ_THREADS = max(1, min(8, os.cpu_count() or 1))
+
+
+def _allocator(device):
+    """``alloc(shape, dtype) -> (host, numpy view to decode into)`` and ``finish(host)``."""
+    if device is None:
+
+        def numpy_array(shape, dtype):
+            out = np.empty(shape, dtype)
+            return out, out
+
+        return numpy_array, lambda host: host
+    try:
+        import torch
+    except ImportError:
+        raise InputError(
+            "load(device=...): torch is not installed; pip install 'priorbake[torch]' or drop device"
+        ) from None
+    device = torch.device(device)
+    pinned = device.type == "cuda"
+
+    def tensor(shape, dtype):
+        name = np.dtype(dtype).name
+        if name not in _TORCH_DTYPES:
+            raise InputError(
+                f"load(device=...): dtype {name} has no torch tensor here; use float32"
+            )
+        host = torch.empty(shape, dtype=getattr(torch, _TORCH_DTYPES[name]), pin_memory=pinned)
+        return host, host.numpy()
+
+    if device.type == "cpu":
+        return tensor, lambda host: host
+    return tensor, lambda host: host.to(device, non_blocking=pinned)
+
+
+_TORCH_DTYPES = {"float32": "float32", "float16": "float16", "float64": "float64"}
 
 
 def open_cache(path: str | Path) -> Cache:
@@ -142,19 +182,26 @@ class Prior:
         views=None,
         *,
         dtype=np.float32,
-    ) -> dict[str, list[np.ndarray | None]]:
+        device=None,
+        threads: int | None = None,
+    ) -> dict[str, list]:
         """Many views' maps at once, for trainers that load a scene up front.
 
-        The same as ``prior[i]`` per view, without building the views; with
-        ``dtype=None`` it skips the float16 -> float32 conversion.
+        The same maps as ``prior[i]`` per view, without building the views.
+        Each map is decoded straight into its own array (no intermediate copy
+        of its size), by ``threads`` decode threads.
 
         Args:
             maps: map names (``depth``, ``depth_model``, ``confidence``,
                 ``confidence_raw``, ``normal``).
             views: view indices or names (default: all).
             dtype: the arrays' dtype; None keeps the stored one (float16 for
-                confidence and normals), which skips a conversion that costs
-                more than the read when the maps go to a GPU anyway.
+                confidence and normals).
+            device: None for numpy arrays; a torch device (``"cpu"``,
+                ``"cuda"``, ``torch.device``) for torch tensors on it (needs the
+                ``torch`` extra). For a CUDA device the maps are decoded into
+                pinned host memory and copied without blocking.
+            threads: decode threads (default :data:`READ_THREADS`).
         Returns:
             ``{map: [array per view]}`` at each view's own size ((H, W) or
             (H, W, 3)); None for maps the prior lacks.
@@ -162,25 +209,34 @@ class Prior:
         unknown = [m for m in maps if m not in _MAPS]
         if unknown:
             raise InputError(f"load: unknown map {unknown[0]!r} (maps: {', '.join(_MAPS)})")
+        threads = READ_THREADS if threads is None else int(threads)
+        if threads < 1:
+            raise InputError(f"load: threads must be at least 1, got {threads}")
         indices = list(range(len(self))) if views is None else [self.cache.index(v) for v in views]
-        out: dict[str, list] = {}
         present = [m for m in maps if m in self.arrays]
+        readers = {name: self._chunk_reader(name) for name in present}
+        allocate, finish = _allocator(device)
 
         def one(task):
             name, i = task
+            reader = readers[name]
             width, height = (int(v) for v in self.cache.sizes[i])
-            view_map = self._chunk(name, i)[:height, :width]
-            if dtype is None:
-                return view_map
-            return as_float32(view_map) if np.dtype(dtype) == np.float32 else view_map.astype(dtype)
+            stored = np.dtype(str(self.group[name].dtype)) if not reader.supported else reader.dtype
+            target = stored if dtype is None else np.dtype(dtype)
+            shape = (height, width, 3) if name == "normal" else (height, width)
+            host, view = allocate(shape, target)
+            reader.read_into(i, view)
+            return finish(host)
 
-        # A few reads in flight overlap the disk with decoding (Blosc and the
-        # file reads release the GIL); results come back in order.
+        # Reads in flight overlap the disk with decoding (Blosc on a worker
+        # thread and the file reads release the GIL); results come back in order.
         tasks = [(name, i) for name in present for i in indices]
-        for name in present:
-            self._chunk_reader(name)
-        with ThreadPoolExecutor(max_workers=4) as pool:
-            results = list(pool.map(one, tasks))
+        if threads == 1 or len(tasks) <= 1:
+            results = [one(t) for t in tasks]
+        else:
+            with ThreadPoolExecutor(max_workers=threads) as pool:
+                results = list(pool.map(one, tasks))
+        out: dict[str, list] = {}
         for k, name in enumerate(present):
             out[name] = results[k * len(indices) : (k + 1) * len(indices)]
         for name in maps:
@@ -194,7 +250,9 @@ class Prior:
         def load(name: str) -> np.ndarray | None:
             if name not in self.arrays:
                 return None
-            return as_float32(self._chunk(name, i)[:height, :width])
+            out = np.empty((height, width, 3) if name == "normal" else (height, width), np.float32)
+            self._chunk_reader(name).read_into(i, out)
+            return out
 
         return PriorView(
             index=i,

@@ -231,7 +231,7 @@ def print_summary(summary) -> None:
     )
     table.add_row(
         "time",
-        f"{summary.seconds:.1f} s ({summary.views_per_second:.2f} views/s), {summary.seconds_in_model:.1f} s in the model",
+        f"{summary.seconds:.1f} s ({summary.views_per_second:.2f} views/s), {summary.seconds_in_model:.2f} s in the model",
     )
     if summary.methods:
         table.add_row(

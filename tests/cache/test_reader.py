@@ -1,0 +1,82 @@
+"""The read path: direct chunk decoding, the torch hand-off, checksums, plain zarr clients."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zarr
+
+from priorbake.cache import open_cache
+from priorbake.errors import InputError
+from tests.cache.test_cache import make_scene, maps_for, write_all
+
+
+@pytest.fixture
+def cache_path(tmp_path):
+    scene = make_scene(tmp_path / "scene")
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    return path, scene
+
+
+def test_plain_zarr_client_reads_the_same_maps(cache_path):
+    path, scene = cache_path
+    prior = open_cache(path).prior("p")
+    for name in ("depth", "confidence", "normal"):
+        arr = zarr.open_array(str(path / "priors" / "p" / name), mode="r")
+        assert type(arr.metadata.codecs[-1]).__name__ == "Crc32cCodec"
+        for i, view in enumerate(scene.views):
+            w, h = view.size
+            expect = getattr(prior[i], name)
+            np.testing.assert_array_equal(np.asarray(arr[i])[:h, :w].astype(np.float32), expect)
+
+
+def test_load_threads_and_dtypes_agree_with_views(cache_path):
+    path, scene = cache_path
+    prior = open_cache(path).prior("p")
+    one = prior.load(("depth", "confidence", "normal", "depth_model"), threads=1)
+    many = prior.load(("depth", "confidence", "normal", "depth_model"), threads=3)
+    stored = prior.load(("confidence", "normal"), dtype=None)
+    for i, view in enumerate(scene.views):
+        w, h = view.size
+        for name in ("depth", "confidence", "normal", "depth_model"):
+            np.testing.assert_array_equal(one[name][i], many[name][i])
+            np.testing.assert_array_equal(one[name][i], getattr(prior[i], name))
+            assert one[name][i].dtype == np.float32 and one[name][i].shape[:2] == (h, w)
+        assert stored["normal"][i].dtype == np.float16
+        np.testing.assert_array_equal(stored["normal"][i].astype(np.float32), one["normal"][i])
+        np.testing.assert_allclose(one["depth"][i], maps_for(view, i)["depth"], rtol=0)
+    with pytest.raises(InputError) as err:
+        prior.load(threads=0)
+    assert str(err.value) == "load: threads must be at least 1, got 0"
+
+
+def test_load_to_torch_tensors(cache_path):
+    torch = pytest.importorskip("torch", reason="the torch extra is not installed")
+    path, scene = cache_path
+    prior = open_cache(path).prior("p")
+    arrays = prior.load()
+    tensors = prior.load(device="cpu")
+    for name in ("depth", "confidence", "normal"):
+        for i in range(len(scene.views)):
+            t = tensors[name][i]
+            assert isinstance(t, torch.Tensor) and t.dtype == torch.float32
+            assert t.device.type == "cpu" and t.is_contiguous()
+            np.testing.assert_array_equal(t.numpy(), arrays[name][i])
+
+
+def test_damaged_chunk_is_named(cache_path):
+    path, _ = cache_path
+    chunk = path / "priors" / "p" / "depth" / "c" / "1" / "0" / "0"
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    prior = open_cache(path).prior("p")
+    np.testing.assert_array_equal(prior[0].depth, prior.load(("depth",), views=[0])["depth"][0])
+    with pytest.raises(InputError) as err:
+        prior[1].depth  # noqa: B018
+    assert str(err.value).startswith(f"{chunk}: chunk checksum (crc32c) mismatch")
+    with pytest.raises(InputError):
+        prior.load(("depth",))
+    with pytest.raises(ValueError, match="checksum"):
+        zarr.open_array(str(path / "priors" / "p" / "depth"), mode="r")[1]
