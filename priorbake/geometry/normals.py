@@ -59,6 +59,9 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     if h < 3 or w < 3:
         return out
     axes = separable_rays(K, (w, h))
+    if axes is not None and depth.dtype == np.float32:
+        _normals_separable(depth, K, axes, out)
+        return out
     if axes is None:
         rays = pixel_rays(K, (w, h))
         X, Y = rays[..., 0] * depth, rays[..., 1] * depth
@@ -85,3 +88,49 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         out[1:-1, 1:-1, 1] = ny * sign
         out[1:-1, 1:-1, 2] = nz * sign
     return out
+
+
+def _normals_separable(depth: np.ndarray, K: np.ndarray, axes, out: np.ndarray) -> None:
+    """The same cross product for a float32 map and a K without skew, in closed form.
+
+    With rays (x_j, y_i, 1), x_j = (j + 0.5 - cx) / fx, the central differences
+    of the back-projected points reduce to those of the depth: with
+    gx = d[i, j+1] - d[i, j-1], sx = d[i, j+1] + d[i, j-1] (gy, sy along the
+    column), fx * fy times the cross product is
+    (-fx gx sy, -fy gy sx, sx sy - x_j n_x - y_i n_y), and its dot product with
+    the point is d sx sy. A third of the full-size temporaries of the general
+    path (a bake computes this for every view).
+    """
+    k = K / K[2, 2]
+    fx, fy = np.float32(k[0, 0]), np.float32(k[1, 1])
+    x = axes[0][1:-1].astype(np.float32)[None, :]
+    y = axes[1][1:-1].astype(np.float32)[:, None]
+    right, left = depth[1:-1, 2:], depth[1:-1, :-2]
+    down, up = depth[2:, 1:-1], depth[:-2, 1:-1]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        gx = right - left
+        sx = np.add(right, left)
+        gy = down - up
+        sy = np.add(down, up)
+        nx = np.multiply(gx, sy, out=gx)
+        nx *= -fx
+        ny = np.multiply(gy, sx, out=gy)
+        ny *= -fy
+        nz = np.multiply(sx, sy, out=sx)
+        facing = np.multiply(depth[1:-1, 1:-1], nz, out=sy)
+        nz -= x * nx
+        nz -= y * ny
+        length = nx * nx
+        length += ny * ny
+        length += nz * nz
+        np.sqrt(length, out=length)
+        # 1 / length facing the camera (n . p < 0), NaN where degenerate or the centre is NaN
+        bad = ~(length > 0)
+        bad |= ~np.isfinite(facing)
+        inv = np.divide(np.float32(1.0), length, out=length)
+        inv[bad] = np.nan
+        np.negative(inv, out=inv, where=facing > 0)
+        inner = out[1:-1, 1:-1]
+        np.multiply(nx, inv, out=inner[..., 0])
+        np.multiply(ny, inv, out=inner[..., 1])
+        np.multiply(nz, inv, out=inner[..., 2])
