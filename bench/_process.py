@@ -35,9 +35,9 @@ import json, sys, time
 import numpy as np
 import onnxruntime as ort
 path, name, shapes = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+outputs, threads = json.loads(sys.argv[4]), int(sys.argv[5])
 options = ort.SessionOptions()
 options.log_severity_level = 3
-threads = int(sys.argv[4]) if len(sys.argv) > 4 else 0
 if threads:
     options.intra_op_num_threads = threads
 session = ort.InferenceSession(path, sess_options=options, providers=["CPUExecutionProvider"])
@@ -46,7 +46,7 @@ inside = 0.0
 for shape in shapes:
     x = rng.random(shape, dtype=np.float32)
     t0 = time.perf_counter()
-    session.run(None, {name: x})
+    session.run(outputs, {name: x})
     inside += time.perf_counter() - t0
 print(json.dumps({"runs": len(shapes), "session_run_s": inside}))
 """
@@ -77,10 +77,16 @@ def run_timed(cmd: list[str], env: dict | None = None, cwd: str | None = None) -
 
 
 def floor_command(
-    model: str, input_name: str, shapes: list[list[int]], threads: int = 0
+    model: str,
+    input_name: str,
+    shapes: list[list[int]],
+    outputs: list[str] | None = None,
+    threads: int = 0,
 ) -> list[str]:
-    cmd = [sys.executable, "-c", FLOOR_SCRIPT, str(model), input_name, json.dumps(shapes)]
-    return cmd + ([str(threads)] if threads else [])
+    """The floor script's command: ``shapes`` one input shape per run; ``outputs``
+    the outputs asked for (None: all); ``threads`` intra-op threads (0: onnxruntime's default)."""
+    args = [str(model), input_name, json.dumps(shapes), json.dumps(outputs), str(threads)]
+    return [sys.executable, "-c", FLOOR_SCRIPT, *args]
 
 
 def alternate(pairs: int, measured, floor, before=None) -> dict:

@@ -4,10 +4,12 @@
    (``input_images`` [S,3,518,518] -> depth, depth_conf, pose_enc and the
    export's other outputs; real 3x3 convolutions over every frame, so that the
    model dominates as VGGT does) bakes a COLMAP scene with ``--max-frames``
-   windows through ``priorbake.bake.pipeline.bake`` (the code ``priorbake run``
-   calls): decode, pad, model, un-pad, sparse alignment, normals, confidence,
-   zarr writes. Wall time of the whole bake is compared with the seconds
-   inside session.run of the same bake. Target: <= 1.10.
+   windows: ``priorbake run --model vggt`` as a whole process (decode, pad,
+   model, un-pad, sparse alignment, normals, confidence, zarr writes) against
+   the floor, a plain script in its own process that opens the same ONNX file
+   with onnxruntime and runs it once per pass on inputs of the same shapes,
+   asking for the same outputs (bench/_process.py). They alternate; the medians
+   of the per-pair wall and CPU ratios are printed. Target: <= 1.10.
 2. Memory. The same bake with a cheap model (no convolutions, same outputs) of
    a 50-view and a 500-view scene with ``--max-frames 16``, each in its own
    process; peak RSS (VmHWM) is compared, in total and above the process's
@@ -21,45 +23,67 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout
 
-from tests.scenes import write_colmap_scene  # noqa: E402
-from tests.vggt_builders import vggt_model  # noqa: E402
+sys.path.insert(0, str(ROOT / "bench"))
 
-from priorbake.bake.pipeline import bake  # noqa: E402
+from _process import alternate, env_with, floor_command, json_line, run_timed  # noqa: E402
+
 from priorbake.models.vggt.model import VGGTModel  # noqa: E402
 from priorbake.scene import load_scene  # noqa: E402
+from priorbake.scene.images import load_image  # noqa: E402
+from tests.support.scenes import write_colmap_scene  # noqa: E402
+from tests.support.vggt_builders import vggt_model  # noqa: E402
 
 
 def overhead(
-    tmp: Path, views: int, size: tuple[int, int], max_frames: int, layers: int, channels: int
+    tmp: Path,
+    views: int,
+    size: tuple[int, int],
+    max_frames: int,
+    layers: int,
+    channels: int,
+    pairs: int,
 ) -> dict:
     write_colmap_scene(tmp / "scene", n_views=views, size=size, n_points=20 * views)
     weights = tmp / "vggt.onnx"
     vggt_model(weights, work_layers=layers, work_channels=channels)
     scene = load_scene(str(tmp / "scene"))
     model = VGGTModel.load(weights, "cpu", max_frames=max_frames)
-    passes = len(model.plan(scene))
-    started = time.perf_counter()
-    summary = bake(scene, model, tmp / "cache.zarr")
-    wall = time.perf_counter() - started
-    assert summary.written == views and not summary.failed, summary
-    return {
-        "views": views,
-        "passes": passes,
-        "wall_s": wall,
-        "session_run_s": summary.seconds_in_model,
-        "per_pass_s": summary.seconds_in_model / passes,
-        "ratio": wall / summary.seconds_in_model,
-        "methods": summary.methods,
-    }
+    batches = model.plan(scene)
+    shapes = []
+    for b in batches:
+        prepared = model.prepare(scene, b, {i: load_image(scene.views[i]) for i in b.run})
+        shapes.append(list(prepared.tensor.shape))
+    wanted = [model.roles["depth"], model.roles["depth_conf"]]
+    if "pose_enc" in model.roles:
+        wanted.append(model.roles["pose_enc"])
+    cache = tmp / "cache"
+    command = [
+        sys.executable, "-m", "priorbake", "run", "--model", "vggt", "--weights", str(weights),
+        "--scene", str(tmp / "scene"), "--cache-dir", str(cache), "--device", "cpu",
+        "--max-frames", str(max_frames),
+    ]  # fmt: skip
+    env = env_with(str(ROOT))
+    res = alternate(
+        pairs,
+        measured=lambda: run_timed(command, env=env),
+        floor=lambda: run_timed(
+            floor_command(str(weights), model.roles["images"], shapes, wanted), env=env
+        ),
+        before=lambda: shutil.rmtree(cache, ignore_errors=True),
+    )
+    alone = [json_line(f.stdout)["session_run_s"] for f in res["floor"]]
+    res.update(views=views, passes=len(batches), per_pass_s=statistics.median(alone) / len(batches))
+    return res
 
 
 _CHILD = """
@@ -118,6 +142,7 @@ def main() -> None:
     # first decode, writing the last pass), which --layers 2 --channels 4 (0.3 s passes) shows.
     parser.add_argument("--layers", type=int, default=4, help="stand-in convolutions per frame")
     parser.add_argument("--channels", type=int, default=24, help="stand-in hidden channels")
+    parser.add_argument("--pairs", type=int, default=3)
     parser.add_argument("--small", type=int, default=50)
     parser.add_argument("--large", type=int, default=500)
     parser.add_argument("--skip-memory", action="store_true")
@@ -126,12 +151,17 @@ def main() -> None:
     size = tuple(int(v) for v in args.size.split("x"))
     if not args.skip_overhead:
         with tempfile.TemporaryDirectory() as tmp:
-            o = overhead(Path(tmp), args.views, size, args.max_frames, args.layers, args.channels)
+            o = overhead(
+                Path(tmp), args.views, size, args.max_frames, args.layers, args.channels, args.pairs
+            )
+        walls = ", ".join(f"{r:.3f}" for r in o["wall_ratios"])
+        cpus = ", ".join(f"{r:.3f}" for r in o["cpu_ratios"])
         print(
-            f"vggt bake overhead: {o['views']} views {size[0]}x{size[1]}, {o['passes']} passes of <= "
-            f"{args.max_frames} frames ({o['per_pass_s'] * 1000:.0f} ms each in session.run), wall "
-            f"{o['wall_s']:.2f} s, inside session.run {o['session_run_s']:.2f} s, ratio {o['ratio']:.3f} "
-            f"(target <= 1.10); alignment {o['methods']}"
+            f"vggt bake / plain session-plus-runs script: {o['views']} views {size[0]}x{size[1]}, "
+            f"{o['passes']} passes of <= {args.max_frames} frames "
+            f"({o['per_pass_s'] * 1000:.0f} ms each alone), {args.pairs} alternating pairs: wall "
+            f"median {o['wall_ratio']:.3f} ({walls}), CPU median {o['cpu_ratio']:.3f} ({cpus}) "
+            f"(target <= 1.10)"
         )
     if args.skip_memory:
         return
