@@ -92,29 +92,37 @@ def floor_command(
 def alternate(pairs: int, measured, floor, before=None) -> dict:
     """Run ``floor()`` and ``measured()`` (each returning a :class:`Timed`) ``pairs`` times.
 
-    ``before()`` runs before every measured command (e.g. to delete the cache).
-    Returns the lists of both and the medians of the wall and CPU ratios.
+    ``measured`` may be a dict of name -> callable: each round then runs the
+    floor and every measured command once, in a rotating order. ``before()``
+    runs before every measured command (e.g. to delete the cache). Returns, per
+    measured command (the key None for a single callable), the lists of both
+    and the medians of the wall and CPU ratios to the floor of the same round.
     """
-    ms, fs = [], []
+    named = measured if isinstance(measured, dict) else {None: measured}
+    runs: dict = {name: [] for name in named}
+    floors = []
+    order = ["floor", *named]
     for k in range(pairs):
-        order = ("f", "m") if k % 2 == 0 else ("m", "f")
-        for which in order:
-            if which == "f":
-                fs.append(floor())
+        for which in order[k % len(order) :] + order[: k % len(order)]:
+            if which == "floor":
+                floors.append(floor())
             else:
                 if before is not None:
                     before()
-                ms.append(measured())
-    wall = [m.wall_s / f.wall_s for m, f in zip(ms, fs, strict=True)]
-    cpu = [m.cpu_s / f.cpu_s for m, f in zip(ms, fs, strict=True)]
-    return {
-        "measured": ms,
-        "floor": fs,
-        "wall_ratios": wall,
-        "cpu_ratios": cpu,
-        "wall_ratio": statistics.median(wall),
-        "cpu_ratio": statistics.median(cpu),
-    }
+                runs[which].append(named[which]())
+    out = {}
+    for name, ms in runs.items():
+        wall = [m.wall_s / f.wall_s for m, f in zip(ms, floors, strict=True)]
+        cpu = [m.cpu_s / f.cpu_s for m, f in zip(ms, floors, strict=True)]
+        out[name] = {
+            "measured": ms,
+            "floor": floors,
+            "wall_ratios": wall,
+            "cpu_ratios": cpu,
+            "wall_ratio": statistics.median(wall),
+            "cpu_ratio": statistics.median(cpu),
+        }
+    return out if isinstance(measured, dict) else out[None]
 
 
 def json_line(text: str) -> dict:

@@ -32,6 +32,7 @@ import argparse
 import cProfile
 import pstats
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -91,22 +92,31 @@ def in_model_seconds(stdout: str) -> float:
     return float(found.group(1))
 
 
-def overhead(tmp: Path, scene: Path, weights: Path, pairs: int) -> dict:
+def overhead(tmp: Path, scene: Path, weights: Path, pairs: int, nices: list[int]) -> dict:
+    """Per helper-thread nice value: the bake against the floor, rounds interleaved."""
     shapes = input_shapes(scene, weights)
     cache = tmp / "cache"
-    env = env_with(str(ROOT))
-    res = alternate(
+
+    def bake_with(nice: int):
+        env = env_with(str(ROOT))
+        env["PRIORBAKE_HELPER_NICE"] = str(nice)
+        return lambda: run_timed(bake_command(scene, weights, cache), env=env)
+
+    results = alternate(
         pairs,
-        measured=lambda: run_timed(bake_command(scene, weights, cache), env=env),
-        floor=lambda: run_timed(floor_command(str(weights), "image", shapes), env=env),
+        measured={nice: bake_with(nice) for nice in nices},
+        floor=lambda: run_timed(
+            floor_command(str(weights), "image", shapes), env=env_with(str(ROOT))
+        ),
         before=lambda: shutil.rmtree(cache, ignore_errors=True),
     )
-    inside = [in_model_seconds(m.stdout) for m in res["measured"]]
-    alone = [json_line(f.stdout)["session_run_s"] for f in res["floor"]]
-    res["model_ratios"] = [a / b for a, b in zip(inside, alone, strict=True)]
-    res["per_view_s"] = [b / len(shapes) for b in alone]
-    res["shape"] = shapes[0]
-    return res
+    for res in results.values():
+        inside = [in_model_seconds(m.stdout) for m in res["measured"]]
+        alone = [json_line(f.stdout)["session_run_s"] for f in res["floor"]]
+        res["model_ratios"] = [a / b for a, b in zip(inside, alone, strict=True)]
+        res["per_view_s"] = [b / len(shapes) for b in alone]
+        res["shape"] = shapes[0]
+    return results
 
 
 # --------------------------------------------------------------------------- CPU profile
@@ -124,7 +134,7 @@ _STEPS = {
         ("geometry/normals.py", "normals_from_depth"),
         ("geometry/normals.py", "orient_normals"),
     ],
-    "pad + encode + write chunks": [("cache/writer.py", "write_view")],
+    "pad + encode + crc32c + write chunks": [("cache/writer.py", "write_view")],
 }
 
 
@@ -181,9 +191,9 @@ def profile_bake(scene_dir: Path, weights: Path, cache: Path) -> dict:
     for p in profiles:
         stats.add(p)
     steps = {k: sum(_inclusive(stats, s, f) for s, f in fs) for k, fs in _STEPS.items()}
-    encode = _builtin(stats, "'encode' of 'numcodecs.blosc.Blosc'")
-    writes = _builtin(stats, "'write' of '_io") + _builtin(stats, "replace")
-    steps["  of which Blosc encode"] = encode
+    chunk_writes = _inclusive(stats, "cache/store.py", "write")
+    writes = _builtin(stats, "'write' of '_io")
+    steps["  of which Blosc encode + crc32c"] = chunk_writes - writes
     steps["  of which file writes"] = writes
     # Blocking calls (queue waits, the event loop's poll) are not work; with a
     # CPU clock they should be ~0 but the profiler's own bookkeeping is not.
@@ -307,11 +317,17 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=3)
     parser.add_argument("--channels", type=int, default=32, help="stand-in hidden channels")
     parser.add_argument("--layers", type=int, default=9, help="stand-in convolutions")
+    parser.add_argument(
+        "--nice",
+        default="19,0",
+        help="helper-thread nice values to compare (PRIORBAKE_HELPER_NICE)",
+    )
     parser.add_argument("--small", type=int, default=20)
     parser.add_argument("--large", type=int, default=120)
     parser.add_argument("--skip", default="", help="comma list of: overhead,cpu,imports,memory")
     args = parser.parse_args()
     skip = set(filter(None, args.skip.split(",")))
+    nices = [int(v) for v in args.nice.split(",")]
     size = tuple(int(v) for v in args.size.split("x"))
     mp = size[0] * size[1] / 1e6
     with tempfile.TemporaryDirectory() as tmp:
@@ -326,19 +342,21 @@ def main() -> None:
         if "overhead" not in skip:
             weights = tmp / "standin.onnx"
             conv_standin(weights, width=args.channels, layers=args.layers)
-            o = overhead(tmp, scene, weights, args.pairs)
-            walls = [m.wall_s for m in o["measured"]]
-            floors = [f.wall_s for f in o["floor"]]
-            print(
-                f"bake / plain session-plus-runs script, {o['shape']} input, "
-                f"{_span(o['per_view_s'], '{:.2f}')} s a view alone, {args.pairs} alternating pairs:\n"
-                f"  wall {_span(walls, '{:.1f}')} s vs {_span(floors, '{:.1f}')} s: ratio median "
-                f"{o['wall_ratio']:.3f} (pairs {_span(o['wall_ratios'])}) (target <= 1.10)\n"
-                f"  CPU ratio median {o['cpu_ratio']:.3f} (pairs {_span(o['cpu_ratios'])})\n"
-                f"  model's time inside the bake / the same runs alone: median "
-                f"{sorted(o['model_ratios'])[len(o['model_ratios']) // 2]:.3f} "
-                f"(pairs {_span(o['model_ratios'])}) (target <= 1.03)"
-            )
+            results = overhead(tmp, scene, weights, args.pairs, nices)
+            for nice, o in results.items():
+                walls = [m.wall_s for m in o["measured"]]
+                floors = [f.wall_s for f in o["floor"]]
+                print(
+                    f"bake (helper threads at nice +{nice}) / plain session-plus-runs script, "
+                    f"{o['shape']} input, {_span(o['per_view_s'], '{:.2f}')} s a view alone, "
+                    f"{args.pairs} rounds:\n"
+                    f"  wall {_span(walls, '{:.1f}')} s vs {_span(floors, '{:.1f}')} s: ratio median "
+                    f"{o['wall_ratio']:.3f} (pairs {_span(o['wall_ratios'])}) (target <= 1.10)\n"
+                    f"  CPU ratio median {o['cpu_ratio']:.3f} (pairs {_span(o['cpu_ratios'])})\n"
+                    f"  model's time inside the bake / the same runs alone: median "
+                    f"{statistics.median(o['model_ratios']):.3f} "
+                    f"(pairs {_span(o['model_ratios'])}) (target <= 1.03)"
+                )
         if "cpu" not in skip:
             c = cpu_outside(tmp, scene, args.pairs)
             p = c["profile"]

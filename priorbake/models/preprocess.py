@@ -180,16 +180,28 @@ def make_tensor(rgb: np.ndarray, policy: InputPolicy, plan: InputPlan) -> np.nda
         canvas = np.full((nh, nw, 3), policy.pad_value, np.float32)
         canvas[y0 : y0 + ch, x0 : x0 + cw] = rgb
         rgb = canvas
+    lo, hi = policy.value_range
+    if policy.layout == "nchw":
+        # Channel by channel into the tensor: the same float32 operations as the
+        # (H, W, 3) expression below, without its full-size temporaries.
+        out = np.empty((1, 3, rgb.shape[0], rgb.shape[1]), np.float32)
+        for c, source in enumerate((2, 1, 0) if policy.channels == "bgr" else (0, 1, 2)):
+            plane = out[0, c]
+            if (lo, hi) != (0.0, 1.0):
+                np.multiply(rgb[..., source], np.float32(hi - lo), out=plane)
+                plane += np.float32(lo)
+            else:
+                np.copyto(plane, rgb[..., source])
+            if policy.mean is not None:
+                plane -= np.float32(policy.mean[c])
+                plane /= np.float32(policy.std[c])
+        return out
     if policy.channels == "bgr":
         rgb = rgb[..., ::-1]
-    lo, hi = policy.value_range
     x = rgb * np.float32(hi - lo) + np.float32(lo) if (lo, hi) != (0.0, 1.0) else rgb
     if policy.mean is not None:
         x = (x - np.asarray(policy.mean, np.float32)) / np.asarray(policy.std, np.float32)
-    x = np.ascontiguousarray(x, dtype=np.float32)
-    if policy.layout == "nchw":
-        return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
-    return x[None]
+    return np.ascontiguousarray(x, dtype=np.float32)[None]
 
 
 def take_map(arr: np.ndarray, name: str) -> np.ndarray:

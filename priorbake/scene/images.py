@@ -27,6 +27,7 @@ __all__ = [
     "read_image_size",
 ]
 
+_CVT_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32))
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 # JPEG start-of-frame markers carry the size; C4 (DHT), C8 (JPG) and CC (DAC) are not frames.
@@ -96,6 +97,10 @@ def decode_image(path: str | Path) -> np.ndarray:
             image = image[:, :, 0]
         elif image.shape[2] == 2:  # grey + alpha
             image = np.concatenate([image[:, :, :1]] * 3 + [image[:, :, 1:]], axis=2)
+        elif image.shape[2] in (3, 4) and image.dtype in _CVT_DTYPES:
+            # one vectorised pass instead of a reversed view and its copy
+            code = cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGBA
+            image = cv2.cvtColor(image, code)
         elif image.shape[2] == 3:
             image = image[:, :, ::-1]
         elif image.shape[2] == 4:
@@ -108,10 +113,11 @@ def decode_image(path: str | Path) -> np.ndarray:
 
 
 def _to_unit_float(image: np.ndarray, path: Path) -> np.ndarray:
+    # One pass, no float32 temporary: the same division as astype, then /.
     if image.dtype == np.uint8:
-        return image.astype(np.float32) / np.float32(255.0)
+        return np.divide(image, np.float32(255.0), dtype=np.float32)
     if image.dtype == np.uint16:
-        return image.astype(np.float32) / np.float32(65535.0)
+        return np.divide(image, np.float32(65535.0), dtype=np.float32)
     if image.dtype in (np.float32, np.float64):
         return np.clip(np.nan_to_num(image.astype(np.float32), nan=0.0), 0.0, 1.0)
     raise InputError(
