@@ -89,7 +89,7 @@ class ExportResult(list):
 def opengl_from_cam_from_world(cam_from_world: np.ndarray) -> np.ndarray:
     """Camera-to-world in OpenGL axes (x right, y up, z backward) from an OpenCV ``[R|t]``.
 
-    The inverse of the DESIGN's Blender conversion (flip y and z columns, invert).
+    The inverse of the Blender conversion in docs/conventions.md (flip y and z columns, invert).
 
     Args:
         cam_from_world: (3, 4) float.

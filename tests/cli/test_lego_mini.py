@@ -1,4 +1,5 @@
-"""The whole job on real NeRF-synthetic views (../shared/data/lego_mini), as a user runs it.
+"""The whole job on real NeRF-synthetic views (lego_mini in the test data folder, see
+tests/support/paths.py), as a user runs it.
 
 Skipped when the folder is absent: users of priorbake do not have it.
 """

@@ -213,7 +213,7 @@ def test_nerfstudio_colmap_round_trip(tmp_path):
         c2w = np.asarray(frame["transform_matrix"], dtype=np.float64)
         back = np.linalg.inv(c2w @ np.diag([1.0, -1.0, -1.0, 1.0]))[
             :3
-        ]  # the DESIGN's Blender conversion
+        ]  # the Blender conversion of docs/conventions.md
         np.testing.assert_allclose(back, cache.cam_from_world[i], atol=1e-12)
         depth = np.load(out / frame["depth_file_path"])
         assert depth.dtype == np.float32 and depth.shape == (H, W)
