@@ -161,37 +161,46 @@ def write_files(npy: Path, pt: Path | None, all_maps) -> None:
 _KEYS = ("depth", "conf", "normal")
 
 
-def read_npy(npy: Path, n: int) -> int:
-    return sum(np.load(npy / f"{i:04d}_{k}.npy").size for i in range(n) for k in _KEYS)
+# Every way keeps what it loaded until the timing ends, as a trainer that loads a
+# scene up front does: dropping each map at once would let the allocator hand the
+# same pages back to the next one, which no trainer gets.
 
 
-def read_pt(pt: Path, n: int) -> int:
-    return sum(torch.load(pt / f"{i:04d}_{k}.pt").numel() for i in range(n) for k in _KEYS)
+def read_npy(npy: Path, n: int) -> list:
+    return [np.load(npy / f"{i:04d}_{k}.npy") for i in range(n) for k in _KEYS]
 
 
-def read_views(cache: Path, n: int) -> int:
+def read_pt(pt: Path, n: int) -> list:
+    return [torch.load(pt / f"{i:04d}_{k}.pt") for i in range(n) for k in _KEYS]
+
+
+def read_views(cache: Path, n: int) -> list:
     prior = priorbake.open_cache(cache).prior("bench")
-    total = 0
+    out = []
     for i in range(n):
         view = prior[i]
-        total += view.depth.size + view.confidence.size + view.normal.size
-    return total
+        out += [view.depth, view.confidence, view.normal]
+    return out
 
 
-def read_load(cache: Path, n: int, threads=None, device=None) -> int:
+def read_load(cache: Path, n: int, threads=None, device=None) -> list:
     prior = priorbake.open_cache(cache).prior("bench")
     loaded = prior.load(("depth", "confidence", "normal"), threads=threads, device=device)
-    if device is not None:
-        return sum(t.numel() for key in loaded for t in loaded[key])
-    return sum(a.size for key in loaded for a in loaded[key])
+    return [a for key in loaded for a in loaded[key]]
+
+
+def count(loaded: list) -> int:
+    return sum(int(np.prod(a.shape)) for a in loaded)
 
 
 def timed(fn, *args, cold_files=None) -> float:
     if cold_files is not None:
         evict(cold_files)
     started = time.perf_counter()
-    fn(*args)
-    return time.perf_counter() - started
+    loaded = fn(*args)
+    seconds = time.perf_counter() - started
+    del loaded
+    return seconds
 
 
 def blosc_chain(cname: str, clevel: int, shuffle: str):
@@ -265,7 +274,7 @@ def main() -> None:
         cache_bytes = prior_bytes(cache)
         npy_bytes = sum(os.path.getsize(f) for f in npy_files)
         pt_bytes = sum(os.path.getsize(f) for f in pt_files)
-        assert read_views(cache, n) == read_npy(npy, n) == read_load(cache, n)
+        assert count(read_views(cache, n)) == count(read_npy(npy, n)) == count(read_load(cache, n))
         ways = {
             "npy": (read_npy, (npy, n), npy_files),
             "prior.load()": (read_load, (cache, n), cache_files),

@@ -12,6 +12,8 @@ was expected and what the file has.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -280,13 +282,40 @@ def _tensor_info(arg) -> TensorInfo:
 # --------------------------------------------------------------------------- pre-load checks
 
 
+def _onnx_pb():
+    """onnx's generated protobuf classes (``ModelProto``, ``TensorProto``).
+
+    ``import onnx`` costs about a second here, nearly all of it the ml_dtypes
+    extension, which these checks never use; the generated module needs only
+    protobuf, so it is loaded on its own unless onnx is already imported. The
+    classes are the same ones ``import onnx`` gives later (protobuf keeps one
+    class per message name).
+    """
+    if "onnx" in sys.modules:
+        return sys.modules["onnx"]
+    cached = sys.modules.get("_priorbake_onnx_pb2")
+    if cached is not None:
+        return cached
+    spec = importlib.util.find_spec("onnx")
+    file = Path(spec.origin).parent / "onnx_ml_pb2.py" if spec and spec.origin else None
+    if file is None or not file.is_file():
+        import onnx
+
+        return onnx
+    module_spec = importlib.util.spec_from_file_location("_priorbake_onnx_pb2", file)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    sys.modules["_priorbake_onnx_pb2"] = module
+    return module
+
+
 def _load_proto(path: Path):
     """Parse the graph without its external data; InputError if it is not ONNX."""
-    import onnx
     from google.protobuf.message import DecodeError
 
     try:
-        proto = onnx.load(str(path), load_external_data=False)
+        proto = _onnx_pb().ModelProto()
+        proto.ParseFromString(path.read_bytes())
     except DecodeError as exc:
         raise InputError(
             f"{path} is not an ONNX model: {exc}; pass the .onnx file with --weights"
@@ -317,11 +346,10 @@ def _iter_tensors(graph):
 
 def _external_refs(proto) -> dict[str, int]:
     """External-data location -> the bytes the model needs from it (max offset + length)."""
-    import onnx
-
+    external = _onnx_pb().TensorProto.EXTERNAL
     refs: dict[str, int] = {}
     for tensor in _iter_tensors(proto.graph):
-        if tensor.data_location != onnx.TensorProto.EXTERNAL:
+        if tensor.data_location != external:
             continue
         entries = {e.key: e.value for e in tensor.external_data}
         location = entries.get("location")
