@@ -79,8 +79,6 @@ class CacheWriter:
             raise InputError(f"{self.path}: no cache there; run `priorbake run` first")
         self.lock.acquire()
         try:
-            if self.lock.stale_note:
-                self.notes.append(self.lock.stale_note)
             if exists:
                 self._open()
             else:

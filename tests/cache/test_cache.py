@@ -3,10 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +14,7 @@ import priorbake
 from priorbake.cache import CacheWriter, open_cache
 from priorbake.cache.lock import LOCK_NAME
 from priorbake.cli import main
-from priorbake.errors import CacheLockedError, InputError, ShapeError, VersionError
+from priorbake.errors import InputError, ShapeError, VersionError
 from priorbake.scene.types import Scene, View
 
 ATTRS = {
@@ -295,49 +291,6 @@ def test_consolidated_after_finish_and_dropped_while_writing(tmp_path, scene):
     assert "consolidated_metadata" in json.loads((path / "zarr.json").read_text())
     with CacheWriter(path, scene):
         assert json.loads((path / "zarr.json").read_text()).get("consolidated_metadata") is None
-
-
-def test_live_lock_refused(tmp_path, scene):
-    path = tmp_path / "c.zarr"
-    write_all(path, scene)
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
-    try:
-        host = socket.gethostname()
-        (path / LOCK_NAME).write_text(json.dumps({"pid": holder.pid, "host": host}))
-        with pytest.raises(CacheLockedError) as err, CacheWriter(path, scene):
-            pass
-        assert str(err.value) == (
-            f"{path}: locked by a running priorbake (pid {holder.pid} on {host}); wait for it to finish or stop it"
-        )
-        assert (path / LOCK_NAME).exists()  # the holder's lock is left alone
-    finally:
-        holder.kill()
-        holder.wait()
-
-
-def test_stale_lock_reported_and_taken_over(tmp_path, scene):
-    path = tmp_path / "c.zarr"
-    write_all(path, scene)
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
-    (path / LOCK_NAME).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname()}))
-    with CacheWriter(path, scene) as cw:
-        assert cw.notes == [
-            f"took over a stale lock {path / LOCK_NAME} (pid {dead.pid} on {socket.gethostname()} is not running)"
-        ]
-        assert json.loads((path / LOCK_NAME).read_text())["pid"] == os.getpid()
-    assert not (path / LOCK_NAME).exists()
-
-
-def test_lock_from_other_host_refused(tmp_path, scene):
-    path = tmp_path / "c.zarr"
-    write_all(path, scene)
-    (path / LOCK_NAME).write_text(json.dumps({"pid": 1, "host": "elsewhere"}))
-    with pytest.raises(CacheLockedError) as err, CacheWriter(path, scene):
-        pass
-    assert str(err.value) == (
-        f"{path}: locked by pid 1 on host elsewhere; if no priorbake runs there any more, delete {path / LOCK_NAME}"
-    )
 
 
 def test_failed_views_recorded(tmp_path, scene):

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -14,6 +16,7 @@ from click.testing import CliRunner
 
 from priorbake.cli import main
 from tests.support.onnx_builders import da2_model
+from tests.support.paths import REPO
 from tests.support.scenes import write_colmap_scene
 
 
@@ -33,6 +36,13 @@ def project(tmp_path, monkeypatch):
     for var in ("PRIORBAKE_DATA", "PRIORBAKE_CACHE", "PRIORBAKE_MODELS"):
         monkeypatch.delenv(var, raising=False)
     return info, tmp_path
+
+
+#: Holds a store's lock in another process until killed.
+HOLD_LOCK = (
+    "import sys, time; from pathlib import Path; from priorbake.cache.lock import StoreLock; "
+    "StoreLock(Path(sys.argv[1])).acquire(); print('locked', flush=True); time.sleep(60)"
+)
 
 
 def run(*args):
@@ -173,15 +183,21 @@ def test_corrupt_image_keeps_written_views(project):
 def test_locked_cache(project):
     info, root = project
     assert run("run", "--model", "depth-anything-v2", "--scene", "dtu/scan1").exit_code == 0
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    store = root / "cache" / "dtu" / "scan1.zarr"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD_LOCK, str(store)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     try:
-        import socket
-
-        lock = root / "cache" / "dtu" / "scan1.zarr" / "priorbake.lock"
-        lock.write_text(json.dumps({"pid": holder.pid, "host": socket.gethostname()}))
+        assert holder.stdout.readline().strip() == "locked"
         result = run("run", "--model", "depth-anything-v2", "--scene", "dtu/scan1", "--force")
         assert result.exit_code == 2
-        assert last_line(result).startswith("Error: ") and f"pid {holder.pid}" in last_line(result)
+        assert last_line(result) == (
+            f"Error: {Path('cache/dtu/scan1.zarr')}: locked by a running priorbake (pid "
+            f"{holder.pid} on {socket.gethostname()}); wait for it to finish or stop it"
+        )
     finally:
         holder.kill()
         holder.wait()
