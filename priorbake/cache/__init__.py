@@ -1,7 +1,8 @@
 """The cache format (zarr v3): the only package that touches zarr."""
 
-from priorbake.cache.layout import FORMAT, VERSION, store_path
+from priorbake.cache.layout import store_path
 from priorbake.cache.reader import Cache, Prior, PriorView, open_cache
+from priorbake.cache.versions import FORMAT, VERSION
 from priorbake.cache.writer import CacheWriter, PriorWriter
 
 __all__ = [

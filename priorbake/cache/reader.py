@@ -16,14 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from priorbake.cache.layout import (
-    READABLE_MAJORS,
-    check_version,
-    validate_prior_attrs,
-    validate_root_attrs,
-)
-from priorbake.cache.migrate import upgrade
 from priorbake.cache.store import ChunkReader, as_float32, open_group, read_flags
+from priorbake.cache.versions import NeedsMigration, read_element
 from priorbake.errors import InputError
 
 __all__ = ["Cache", "Prior", "PriorView", "open_cache"]
@@ -46,16 +40,22 @@ class Cache:
                 f"{self.path}: no cache there; run `priorbake run` first or check the path"
             )
         group = open_group(self.path, "r")
-        attrs = dict(group.attrs.get("priorbake", {}))
-        major, minor = check_version(attrs, self.path)
-        if major < min(READABLE_MAJORS):
-            upgrade(self.path, (major, minor), min(READABLE_MAJORS))
+        try:
+            root = read_element("root", dict(group.attrs.get("priorbake", {})), self.path)
+            for name in sorted(group["priors"].group_keys()) if "priors" in group else []:
+                where = self.path / "priors" / name
+                attrs = dict(group["priors"][name].attrs.get("priorbake_prior", {}))
+                read_element("prior", attrs, where, default_version=root.attrs["version"])
+        except NeedsMigration:
+            # Written by an older priorbake: upgraded in place under the writer's lock.
+            from priorbake.cache.writer import migrate
+
+            migrate(self.path)
             group = open_group(self.path, "r")
-            attrs = dict(group.attrs["priorbake"])
-        validate_root_attrs(attrs, self.path)
+            root = read_element("root", dict(group.attrs.get("priorbake", {})), self.path)
         self.group = group
-        self.attrs = attrs
-        self.version = (major, minor)
+        self.attrs = root.attrs
+        self.version = root.version
         cams = group["cameras"]
         self.names: list[str] = list(cams.attrs["names"])
         self.sizes = np.asarray(cams["sizes"][...], dtype=np.int32)
@@ -107,8 +107,14 @@ class Prior:
         self.cache = cache
         self.name = name
         self.group = cache.group["priors"][name]
-        self.attrs = dict(self.group.attrs["priorbake_prior"])
-        validate_prior_attrs(self.attrs, cache.path / "priors" / name, cache.version[0])
+        element = read_element(
+            "prior",
+            dict(self.group.attrs.get("priorbake_prior", {})),
+            cache.path / "priors" / name,
+            default_version=cache.attrs["version"],
+        )
+        self.attrs = element.attrs
+        self.version = element.version
         self.arrays = set(self.attrs["arrays"])
         self._readers: dict[str, ChunkReader] = {}
 

@@ -13,22 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from priorbake import __version__
-from priorbake.cache.layout import (
-    ARRAY_DTYPES,
-    FORMAT,
-    VERSION,
-    check_version,
-    validate_prior_attrs,
-    validate_root_attrs,
-)
+from priorbake.cache.layout import ARRAY_DTYPES
 from priorbake.cache.lock import StoreLock
-from priorbake.cache.migrate import upgrade
 from priorbake.cache.store import ChunkWriter, compressors, consolidate, open_group, read_flags
+from priorbake.cache.versions import ATTRS_KEY, migrate_store, read_element, stamp
 from priorbake.errors import InputError, ShapeError
 from priorbake.scene.types import Scene
 
-__all__ = ["PROVENANCE_KEYS", "CacheWriter", "PriorWriter"]
+__all__ = ["PROVENANCE_KEYS", "CacheWriter", "PriorWriter", "migrate", "write_attrs"]
 
 #: Attributes that must match for views to share one prior group.
 PROVENANCE_KEYS = ("model", "weights", "preprocess", "options", "outputs")
@@ -36,6 +28,25 @@ PROVENANCE_KEYS = ("model", "weights", "preprocess", "options", "outputs")
 
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def write_attrs(kind: str, group, attrs: dict, where: Path) -> dict:
+    """Stamp, validate and write an element's priorbake attributes; returns what was written."""
+    stamped = stamp(kind, attrs)
+    read_element(kind, stamped, where)
+    group.attrs[ATTRS_KEY[kind]] = stamped
+    return stamped
+
+
+def migrate(path: str | Path) -> bool:
+    """Upgrade a store written by an older priorbake, under its lock; True if it changed."""
+    path = Path(path)
+    with StoreLock(path):
+        group = open_group(path, "r+", consolidated=False)
+        changed = migrate_store(path, group)
+        if changed:
+            consolidate(path)
+    return changed
 
 
 def _fill(dtype: str):
@@ -112,16 +123,9 @@ class CacheWriter:
         self.path.mkdir(parents=True, exist_ok=True)
         group = open_group(self.path, "a")
         now = _now()
-        root = {
-            "format": FORMAT,
-            "version": VERSION,
-            "scene": self._scene_attrs(),
-            "writer": {"name": "priorbake", "version": __version__},
-            "created": now,
-            "updated": now,
-        }
-        validate_root_attrs(root, self.path)
-        group.attrs["priorbake"] = root
+        write_attrs(
+            "root", group, {"scene": self._scene_attrs(), "created": now, "updated": now}, self.path
+        )
         n = len(scene.views)
         cams = group.require_group("cameras")
         cams.attrs["names"] = [v.name for v in scene.views]
@@ -139,13 +143,8 @@ class CacheWriter:
 
     def _open(self) -> None:
         group = open_group(self.path, "r+", consolidated=False)
-        attrs = dict(group.attrs.get("priorbake", {}))
-        major, minor = check_version(attrs, self.path)
-        if major < 1:
-            upgrade(self.path, (major, minor), 1)
-            group = open_group(self.path, "r+", consolidated=False)
-            attrs = dict(group.attrs["priorbake"])
-        validate_root_attrs(attrs, self.path)
+        migrate_store(self.path, group)  # under the lock; refuses versions it cannot read
+        attrs = read_element("root", dict(group.attrs.get("priorbake", {})), self.path).attrs
         self.group = group
         if self.scene is not None:
             self._check_same_scene(attrs)
@@ -154,7 +153,7 @@ class CacheWriter:
         attrs["updated"] = _now()
         # Writing the root attributes drops the consolidated metadata, so a
         # reader never trusts metadata that this run may make stale.
-        group.attrs["priorbake"] = attrs
+        write_attrs("root", group, attrs, self.path)
 
     def _check_same_scene(self, attrs: dict) -> None:
         stored = attrs["scene"]
@@ -243,7 +242,8 @@ class CacheWriter:
             "created": now,
             "updated": now,
         }
-        validate_prior_attrs(full, self.path / "priors" / name)
+        # Validated before anything is created.
+        read_element("prior", stamp("prior", full), self.path / "priors" / name)
         group = priors.require_group(name)
         for array in arrays:
             dtype = ARRAY_DTYPES[array]
@@ -263,7 +263,7 @@ class CacheWriter:
                 fill_value=_fill(dtype),
                 compressors=compressors(dtype),
             )
-        group.attrs["priorbake_prior"] = full
+        write_attrs("prior", group, full, self.path / "priors" / name)
         return PriorWriter(self, group)
 
     def finish(self) -> None:
@@ -370,8 +370,7 @@ class PriorWriter:
 
     def update_attrs(self, update: dict) -> None:
         attrs = {**self.attrs, **update, "updated": _now()}
-        validate_prior_attrs(attrs, self.cache.path / "priors" / self.name)
-        self.group.attrs["priorbake_prior"] = attrs
+        write_attrs("prior", self.group, attrs, self.cache.path / "priors" / self.name)
 
     def finish(self) -> str:
         """Mark the group complete when every view is done; returns the status."""

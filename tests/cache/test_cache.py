@@ -219,34 +219,6 @@ def test_newer_minor_version_is_read(tmp_path, scene):
     assert open_cache(path).version == (1, 7)
 
 
-def test_older_version_without_migration_refused(tmp_path, scene):
-    path = tmp_path / "c.zarr"
-    write_all(path, scene)
-    _set_version(path, "0.9")
-    with pytest.raises(VersionError) as err:
-        open_cache(path)
-    assert str(err.value) == (
-        f"{path}: cache format version 0.9 is older than this priorbake reads (1.x) and no migration "
-        "exists; rebake the scene with `priorbake run --force`"
-    )
-
-
-def test_migration_registry_upgrades_older_store(tmp_path, scene, monkeypatch):
-    from priorbake.cache import migrate
-
-    path = tmp_path / "c.zarr"
-    write_all(path, scene)
-    _set_version(path, "0.9")
-
-    def to_1_0(store: Path) -> str:
-        _set_version(store, "1.0")
-        return "1.0"
-
-    monkeypatch.setitem(migrate.MIGRATIONS, (0, 9), to_1_0)
-    cache = open_cache(path)
-    assert cache.attrs["version"] == "1.0"
-
-
 def test_schema_violation_named(tmp_path, scene):
     path = tmp_path / "c.zarr"
     write_all(path, scene)

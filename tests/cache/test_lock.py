@@ -105,7 +105,7 @@ def test_released_lock_file_unlinked_under_a_waiter_is_not_shared(tmp_path):
 def test_simultaneous_runs_one_writes_the_other_exits_2(tmp_path):
     # The winner holds the lock for its whole bake (about a second with this
     # stand-in), far longer than the two starts can differ by.
-    write_colmap_scene(tmp_path / "data" / "dtu" / "scan1", n_views=6, size=(96, 72), n_points=60)
+    write_colmap_scene(tmp_path / "data" / "dtu" / "scan1", n_views=8, size=(160, 120), n_points=60)
     (tmp_path / "models").mkdir()
     conv_standin(tmp_path / "models" / "depth-anything-v2.onnx", width=16, layers=2)
     pairs = 2
