@@ -10,6 +10,7 @@ model never waits on I/O.
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -125,9 +126,13 @@ def _load(view: View, size: tuple[int, int]) -> LoadedImage:
     return LoadedImage(rgb=np.clip(rgb, 0.0, 1.0), mask=mask)
 
 
-def _thumbnail(depth: np.ndarray, side: int = 96) -> np.ndarray:
+#: Longest side of the depth thumbnails that the seam check compares.
+_THUMB = 96
+
+
+def _thumbnail(depth: np.ndarray, side: int = _THUMB) -> np.ndarray:
     step = max(1, -(-max(depth.shape) // side))
-    return np.ascontiguousarray(depth[step // 2 :: step, step // 2 :: step])
+    return np.ascontiguousarray(depth[step // 2 :: step, step // 2 :: step], dtype=np.float32)
 
 
 def _relative_difference(other: np.ndarray, written: np.ndarray) -> float | None:
@@ -141,32 +146,66 @@ class _ContextCheck:
     """How much a view's aligned depth from a pass where it was context differs
     from the depth written from its own pass: the seams between windows.
 
-    Thumbnails (at most 96 pixels a side) are kept only for views that are
-    context somewhere, so memory stays small whatever the scene.
+    Each (view, pass where it is context) has a slot in two per-view state
+    arrays of the prior: ``state/context_disagreement`` (N, K) holds the value
+    once both depths are known, ``state/context_depth`` (N, K, 96, 96) holds a
+    context thumbnail until the view's own depth is written. Both live in the
+    store, so a resumed run ends with the figures of an uninterrupted one.
     """
 
-    def __init__(self, batches: list[Batch]):
-        self.context_views = {j for b in batches for j in b.run if j not in b.write}
-        self.written: dict[int, np.ndarray] = {}
-        self.pending: dict[int, list[np.ndarray]] = {}
-        self.results: dict[int, list[float]] = {}
+    def __init__(self, batches: list[Batch], prior: PriorWriter, written: np.ndarray):
+        self.slots: dict[int, list[int]] = {}
+        for k, b in enumerate(batches):
+            for j in b.run:
+                if j not in b.write:
+                    self.slots.setdefault(j, []).append(k)
+        self.context_views = set(self.slots)
+        self.pass_index = {id(b): k for k, b in enumerate(batches)}
+        width = max(len(v) for v in self.slots.values())
+        self.values = prior.rows("context_disagreement", (width,), "float64")
+        self.pending = prior.rows("context_depth", (width, _THUMB, _THUMB), "float32")
+        self.prior = prior
+        self.written = written.copy()  # views whose own depth is in the store
+        self.thumbs: dict[int, np.ndarray | None] = {}
 
-    def _record(self, i: int, value: float | None) -> None:
-        if value is not None:
-            self.results.setdefault(i, []).append(value)
+    def _own(self, i: int) -> np.ndarray | None:
+        if i not in self.thumbs:
+            self.thumbs[i] = (
+                _thumbnail(self.prior.read_map("depth", i)) if self.written[i] else None
+            )
+        return self.thumbs[i]
 
-    def own(self, i: int, depth: np.ndarray) -> None:
-        if i in self.context_views:
-            self.written[i] = _thumbnail(depth)
-            for other in self.pending.pop(i, []):
-                self._record(i, _relative_difference(other, self.written[i]))
+    def _record(self, i: int, slot: int, value: float | None) -> None:
+        row = np.array(self.values.read(i), dtype=np.float64)
+        row[slot] = np.nan if value is None else value
+        self.values.write(i, row)
 
-    def context(self, i: int, depth: np.ndarray) -> None:
+    def own(self, i: int, depth: np.ndarray | None) -> None:
+        """View ``i``'s own depth was written (None: written without scene depth)."""
+        self.written[i] = True
+        if i not in self.context_views:
+            return
+        self.thumbs[i] = None if depth is None else _thumbnail(depth)
+        pending = np.array(self.pending.read(i))
+        waiting = [s for s in range(len(self.slots[i])) if np.isfinite(pending[s]).any()]
+        if self.thumbs[i] is None or not waiting:
+            return
+        h, w = self.thumbs[i].shape
+        for s in waiting:
+            self._record(i, s, _relative_difference(pending[s, :h, :w], self.thumbs[i]))
+        self.pending.clear(i)
+
+    def context(self, i: int, batch: Batch, depth: np.ndarray) -> None:
+        slot = self.slots[i].index(self.pass_index[id(batch)])
         thumb = _thumbnail(depth)
-        if i in self.written:
-            self._record(i, _relative_difference(thumb, self.written[i]))
-        else:
-            self.pending.setdefault(i, []).append(thumb)
+        own = self._own(i)
+        if own is not None:
+            self._record(i, slot, _relative_difference(thumb, own))
+        elif not self.written[i]:
+            pending = np.array(self.pending.read(i))
+            pending[slot] = np.nan
+            pending[slot, : thumb.shape[0], : thumb.shape[1]] = thumb
+            self.pending.write(i, pending)
 
 
 class _Writer(threading.Thread):
@@ -187,7 +226,6 @@ class _Writer(threading.Thread):
         # holds a whole pass's outputs.
         self.inbox: queue.Queue = queue.Queue(maxsize=1)
         self.error: BaseException | None = None
-        self.normal_sources: Counter = Counter()
         self.seams: _ContextCheck | None = None
 
     def run(self) -> None:
@@ -198,17 +236,26 @@ class _Writer(threading.Thread):
             if self.error is not None:
                 continue
             try:
-                self._write(*item)
+                if item[0] == "failed":
+                    self._fail(*item[1:])
+                else:
+                    self._write(*item[1:])
             except BaseException as exc:  # handed to the main thread
                 self.error = exc
 
+    def _fail(self, i: int, reason: str, code: str) -> None:
+        self.prior.mark_failed(i, reason, code)
+        self.summary.failed[self.scene.views[i].name] = reason
+
     def _write(
         self,
+        planned: Batch,
         batch: Batch,
         result: BatchResult,
         masks: dict[int, np.ndarray | None],
         write: list[int],
     ) -> None:
+        """Write a pass's views; ``batch`` is the pass as run (``planned`` less unusable images)."""
         result = self.model.finish(self.scene, batch, result)
         similarity = None
         if result.cam_from_world:
@@ -222,8 +269,7 @@ class _Writer(threading.Thread):
                 check_prediction(pred, view.size, self.model.allows_nan)
                 out = finish_view(view, pred, self.model.depth_kind, masks.get(i), similarity)
             except ViewFailed as exc:
-                self.prior.mark_failed(i, str(exc))
-                self.summary.failed[view.name] = str(exc)
+                self._fail(i, str(exc), "prediction")
                 continue
             self.prior.write_view(
                 i,
@@ -233,25 +279,29 @@ class _Writer(threading.Thread):
                 confidence_raw=out.confidence_raw,
                 normal=out.normal,
                 alignment=out.alignment,
+                state={
+                    "method": out.method,
+                    "normal_source": "model" if pred.normal is not None else "depth",
+                },
             )
             self.summary.methods[out.method] = self.summary.methods.get(out.method, 0) + 1
             if out.method == "none" and isinstance(similarity, str):
                 note = f"no per-pass similarity to fall back on: {similarity}"
                 if note not in self.summary.notes:
                     self.summary.notes.append(note)
-            if self.seams is not None and out.method != "none":
-                self.seams.own(i, out.depth)
-            self.normal_sources["model" if pred.normal is not None else "depth"] += 1
+            if self.seams is not None:
+                depth = None if out.method == "none" else np.asarray(out.depth, np.float32)
+                self.seams.own(i, depth)
             self.summary.written += 1
             if self.progress is not None:
                 self.progress(1)
         if self.seams is not None:
-            self._check_context(batch, result, masks, similarity)
+            self._check_context(planned, batch, result, masks, similarity)
 
-    def _check_context(self, batch, result, masks, similarity) -> None:
+    def _check_context(self, planned, batch, result, masks, similarity) -> None:
         for j in batch.run:
             pred = result.predictions.get(j)
-            if j in batch.write or pred is None or pred.depth_model is None:
+            if j in planned.write or pred is None or pred.depth_model is None:
                 continue
             conf = None
             if pred.confidence_raw is not None:
@@ -264,7 +314,7 @@ class _Writer(threading.Thread):
                 similarity,
             )
             if method != "none":
-                self.seams.context(j, depth)
+                self.seams.context(j, planned, np.asarray(depth, np.float32))
 
 
 def bake(
@@ -355,33 +405,40 @@ def _bake(
         todo = [(b, w) for b, w in todo if w]
         to_write = sum(len(w) for _, w in todo)
         summary.skipped = int(done.sum())
-        prior.clear_failed(i for _, w in todo for i in w)
         if on_start is not None:
             on_start(to_write, summary.skipped)
         writer = _Writer(scene, model, prior, summary, progress)
         if model.depth_kind not in ("scene", "none") and any(
             set(b.run) - set(b.write) for b in batches
         ):
-            writer.seams = _ContextCheck(batches)
+            writer.seams = _ContextCheck(batches, prior, done)
         writer.start()
         try:
-            _run_passes(
-                original,
-                scene,
-                model,
-                todo,
-                writer,
-                summary,
-                prefetch,
-                pool,
-                {id(batches[0]): early} if early is not None else {},
-            )
-        finally:
-            writer.inbox.put(None)
-            writer.join()
-            _finish_attrs(prior, model, summary, writer)
-        if writer.error is not None:
-            raise writer.error
+            try:
+                _run_passes(
+                    original,
+                    scene,
+                    model,
+                    todo,
+                    writer,
+                    summary,
+                    prefetch,
+                    pool,
+                    {id(batches[0]): early} if early is not None else {},
+                )
+            finally:
+                writer.inbox.put(None)
+                writer.join()
+            if writer.error is not None:
+                raise writer.error
+        except BaseException:
+            # The attributes follow the arrays even for a run that stops here;
+            # the next run derives them again, so a failure to write them now is no loss.
+            with contextlib.suppress(Exception):
+                _finish_attrs(prior, model, writer)
+                prior.finish(commit=False)
+            raise
+        _finish_attrs(prior, model, writer)
         summary.status = prior.finish()
         cache.finish()
     summary.seconds = time.perf_counter() - started
@@ -389,10 +446,25 @@ def _bake(
 
 
 def _decode(original: Scene, scene: Scene, model: PriorModel, batch: Batch):
-    """Decode a pass's images and let the model pre-process them (a decode thread)."""
-    images = {i: _load(original.views[i], scene.views[i].size) for i in batch.run}
+    """Decode a pass's images and let the model pre-process them (a decode thread).
+
+    A view whose image cannot be used is left out of the pass and returned
+    with the reason; the pass runs on the others (None when it writes none).
+    """
+    images, failed = {}, {}
+    for i in batch.run:
+        try:
+            images[i] = _load(original.views[i], scene.views[i].size)
+        except InputError as exc:
+            failed[i] = str(exc)
+    if failed:
+        batch = Batch(
+            run=[i for i in batch.run if i not in failed],
+            write=[i for i in batch.write if i not in failed],
+        )
     masks = {i: images[i].mask for i in batch.run}
-    return masks, model.prepare(scene, batch, images)
+    prepared = model.prepare(scene, batch, images) if batch.write else None
+    return masks, prepared, batch, failed
 
 
 def _run_passes(original, scene, model, todo, writer, summary, prefetch, pool, early) -> None:
@@ -407,25 +479,31 @@ def _run_passes(original, scene, model, todo, writer, summary, prefetch, pool, e
     for k in range(max(1, prefetch)):
         submit(k)
     for k, (batch, write) in enumerate(todo):
-        masks, prepared = pending.pop(0).result()
+        masks, prepared, ran, failed = pending.pop(0).result()
         submit(k + max(1, prefetch))
         if writer.error is not None:
             break
-        result = model.run(scene, batch, prepared)
+        for i, reason in failed.items():
+            if i in write:
+                writer.inbox.put(("failed", i, reason, "image"))
+        write = [i for i in write if i not in failed]
+        if prepared is None or not write:
+            continue
+        result = model.run(scene, ran, prepared)
         summary.seconds_in_model += float(result.seconds_in_model)
         del prepared
-        writer.inbox.put((batch, result, masks, write))
+        writer.inbox.put(("pass", batch, ran, result, masks, write))
     for fut in [*pending, *early.values()]:
         fut.cancel()
 
 
-def _finish_attrs(
-    prior: PriorWriter, model: PriorModel, summary: BakeSummary, writer: _Writer
-) -> None:
+def _finish_attrs(prior: PriorWriter, model: PriorModel, writer: _Writer) -> None:
+    """The prior's summary attributes, derived from its per-view arrays alone."""
     attrs = prior.attrs
-    methods = dict(attrs["depth"].get("alignment", {}).get("views", {}))
-    for key, count in summary.methods.items():
-        methods[key] = methods.get(key, 0) + count
+    done = prior.done
+    stored = prior.read_state("method")
+    methods = Counter(str(m) for m, d in zip(stored, done, strict=True) if d and m)
+    methods = dict(sorted(methods.items())) if stored is not None else {}
     depth = dict(attrs["depth"])
     if model.depth_kind not in ("scene", "none"):
         aligned = [m for m in methods if m in ("sparse", "sim3") and methods[m]]
@@ -453,17 +531,23 @@ def _finish_attrs(
         }
     update = {}
     if writer.seams is not None:
-        update["windows"] = _window_attrs(attrs.get("windows"), writer.seams, prior.names)
+        update["windows"] = _window_attrs(writer.seams, prior.names)
     normal = dict(attrs["normal"])
-    if writer.normal_sources:
-        normal["source"] = "model" if writer.normal_sources.get("model") else "depth"
+    sources = prior.read_state("normal_source")
+    if sources is not None:
+        found = {str(s) for s, d in zip(sources, done, strict=True) if d and s}
+        if found:
+            normal["source"] = "model" if "model" in found else "depth"
     prior.update_attrs({"depth": depth, "normal": normal, **update})
 
 
-def _window_attrs(previous: dict | None, seams: _ContextCheck, names: list[str]) -> dict:
-    views = dict((previous or {}).get("context_disagreement", {}).get("views", {}))
-    for i, values in seams.results.items():
-        views[names[i]] = float(np.median(values))
+def _window_attrs(seams: _ContextCheck, names: list[str]) -> dict:
+    views = {}
+    for i in sorted(seams.context_views):
+        row = np.asarray(seams.values.read(i), dtype=np.float64)
+        row = row[np.isfinite(row)]
+        if row.size:
+            views[names[i]] = float(np.median(row))
     values = np.array(list(views.values()), dtype=np.float64)
     return {
         "context_views": len(seams.context_views),

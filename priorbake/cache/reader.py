@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from priorbake.cache.lock import lock_holder
 from priorbake.cache.store import ChunkReader, as_float32, open_group, read_flags
 from priorbake.cache.versions import NeedsMigration, read_element
 from priorbake.errors import InputError
@@ -36,6 +37,12 @@ class Cache:
     def __init__(self, path: Path):
         self.path = Path(path)
         if not (self.path / "zarr.json").is_file():
+            holder = lock_holder(self.path)
+            if holder is not None:
+                raise InputError(
+                    f"{self.path}: the cache is being created by a running priorbake ({holder}); "
+                    f"open it when that run has finished"
+                )
             raise InputError(
                 f"{self.path}: no cache there; run `priorbake run` first or check the path"
             )
@@ -56,11 +63,17 @@ class Cache:
         self.group = group
         self.attrs = root.attrs
         self.version = root.version
-        cams = group["cameras"]
-        self.names: list[str] = list(cams.attrs["names"])
-        self.sizes = np.asarray(cams["sizes"][...], dtype=np.int32)
-        self.K = np.asarray(cams["K"][...], dtype=np.float64)
-        self.cam_from_world = np.asarray(cams["cam_from_world"][...], dtype=np.float64)
+        try:
+            cams = group["cameras"]
+            self.names: list[str] = list(cams.attrs["names"])
+            self.sizes = np.asarray(cams["sizes"][...], dtype=np.int32)
+            self.K = np.asarray(cams["K"][...], dtype=np.float64)
+            self.cam_from_world = np.asarray(cams["cam_from_world"][...], dtype=np.float64)
+        except KeyError as exc:
+            raise InputError(
+                f"{self.path}: the store has no cameras ({exc}); it is damaged or was written "
+                f"by a run that did not commit: rerun `priorbake run` on it"
+            ) from None
 
     @property
     def scene(self) -> dict:
@@ -106,7 +119,13 @@ class Prior:
     def __init__(self, cache: Cache, name: str):
         self.cache = cache
         self.name = name
-        self.group = cache.group["priors"][name]
+        try:
+            self.group = cache.group["priors"][name]
+        except KeyError:
+            raise InputError(
+                f"{cache.path}: prior '{name}' is being replaced by a running priorbake "
+                f"(`--force`); open the cache again"
+            ) from None
         element = read_element(
             "prior",
             dict(self.group.attrs.get("priorbake_prior", {})),
@@ -134,6 +153,15 @@ class Prior:
     @property
     def names(self) -> list[str]:
         return self.cache.names
+
+    def state(self, key: str) -> np.ndarray | None:
+        """Per-view state ``state/<key>`` (N,): ``method``, ``failure``, ``failure_code``,
+        ``normal_source``, ...; None when the prior has none."""
+        if "state" not in self.group or key not in self.group["state"]:
+            return None
+        array = self.group["state"][key]
+        values = np.asarray(array[...])
+        return values.astype(object) if values.dtype.kind in "TUO" else values
 
     def __len__(self) -> int:
         return len(self.cache)

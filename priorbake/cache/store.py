@@ -22,6 +22,7 @@ __all__ = [
     "as_float32",
     "compressors",
     "consolidate",
+    "create_array",
     "open_group",
     "read_flags",
 ]
@@ -49,6 +50,11 @@ def compressors(dtype: str) -> list:
     if dtype == "bool":
         return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle")]
     return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
+
+
+def create_array(group: zarr.Group, name: str, **kwargs):
+    """An array of ``group`` as priorbake stores every array (``zarr.Group.create_array`` arguments)."""
+    return group.create_array(name, **kwargs)
 
 
 def open_group(path: Path, mode: str, *, consolidated: bool | None = None) -> zarr.Group:
@@ -167,3 +173,12 @@ class ChunkWriter(_DirectChunks):
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         tmp.write_bytes(self.codec.encode(data))
         os.replace(tmp, path)
+
+    def delete(self, index: int) -> None:
+        """Drop the chunk of view ``index``: it reads as the fill value."""
+        if not self.supported:
+            self.array[index] = np.full(
+                self.array.shape[1:], self.array.fill_value, dtype=self.dtype
+            )
+            return
+        self.path(index).unlink(missing_ok=True)

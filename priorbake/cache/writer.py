@@ -1,12 +1,27 @@
 """Writing a cache: cameras once, then prior groups view by view.
 
 Every array is chunked one view per chunk, so a view is one chunk write and
-an interrupted run loses at most the views in flight. ``done`` is set only
-after a view's maps are written, so it is the record of completion.
+an interrupted run loses at most the views in flight. ``done`` is written
+last for a view, after its maps and its per-view state (``state/*``: the
+alignment method, the failure reason and code, ...), so it is the record of
+completion, and every summary attribute is derived from these arrays when a
+run finishes: a resumed run ends with the attributes of an uninterrupted one.
+
+Commits come last. A store is built under ``<store>/.staging`` and moved
+into place with its root ``zarr.json`` last; a new prior group is built
+there and renamed in once its arrays and attributes exist; a prior rebaked
+by ``--force`` is baked there whole and swapped in when the run ends, so a
+kill at any instant leaves the old state or the new. Leftovers (staging,
+interrupted swaps, temporary chunk files) are cleaned, or rolled back, when
+a store is next opened for writing, under its lock.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import errno
+import os
 import shutil
 from datetime import UTC, datetime
 from pathlib import Path
@@ -15,19 +30,50 @@ import numpy as np
 
 from priorbake.cache.layout import ARRAY_DTYPES
 from priorbake.cache.lock import StoreLock
-from priorbake.cache.store import ChunkWriter, compressors, consolidate, open_group, read_flags
+from priorbake.cache.store import (
+    ChunkReader,
+    ChunkWriter,
+    compressors,
+    consolidate,
+    create_array,
+    open_group,
+    read_flags,
+)
 from priorbake.cache.versions import ATTRS_KEY, migrate_store, read_element, stamp
 from priorbake.errors import InputError, ShapeError
 from priorbake.scene.types import Scene
 
-__all__ = ["PROVENANCE_KEYS", "CacheWriter", "PriorWriter", "migrate", "write_attrs"]
+__all__ = [
+    "FAILURE_CODES",
+    "PROVENANCE_KEYS",
+    "STAGING",
+    "CacheWriter",
+    "PriorWriter",
+    "migrate",
+    "write_attrs",
+]
 
 #: Attributes that must match for views to share one prior group.
 PROVENANCE_KEYS = ("model", "weights", "preprocess", "options", "outputs")
+#: Where stores, new prior groups and --force rebakes are built before their commit.
+STAGING = ".staging"
+#: ``state/failure_code`` of a view: why it is not done.
+FAILURE_CODES = {"none": 0, "prediction": 1, "image": 2, "damaged": 3, "input_changed": 4}
+#: dtype and fill value of the per-view state arrays priorbake itself writes.
+_STATE = {
+    "method": (str, ""),
+    "normal_source": (str, ""),
+    "failure": (str, ""),
+    "failure_code": ("uint8", 0),
+}
 
 
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def _fill(dtype: str):
+    return False if dtype == "bool" else np.nan
 
 
 def write_attrs(kind: str, group, attrs: dict, where: Path) -> dict:
@@ -49,8 +95,96 @@ def migrate(path: str | Path) -> bool:
     return changed
 
 
-def _fill(dtype: str):
-    return False if dtype == "bool" else np.nan
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [
+        ctypes.c_int,
+        ctypes.c_char_p,
+        ctypes.c_int,
+        ctypes.c_char_p,
+        ctypes.c_uint,
+    ]
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _drop_empty(*folders: Path) -> None:
+    for folder in folders:
+        with contextlib.suppress(OSError):
+            folder.rmdir()
+
+
+def _clean_leftovers(path: Path) -> None:
+    """Roll back interrupted swaps, drop staging and temporary files (the lock is held)."""
+    staging = path / STAGING
+    trash = staging / "trash"
+    if (trash / "zarr.json").exists() and not (path / "zarr.json").exists():
+        # A store replacement stopped before its commit: the old store comes back.
+        for entry in ("cameras", "priors"):
+            if (trash / entry).exists():
+                _remove(path / entry)
+                os.rename(trash / entry, path / entry)
+        os.rename(trash / "zarr.json", path / "zarr.json")
+    if (trash / "priors").is_dir():
+        for old in (trash / "priors").iterdir():
+            if not (path / "priors" / old.name).exists():
+                os.rename(old, path / "priors" / old.name)  # a --force swap stopped half way
+    _remove(staging)
+    if not (path / "zarr.json").exists():
+        # Never committed: whatever is there is an interrupted creation.
+        for child in path.iterdir():
+            if child.name != StoreLock(path).path.name:
+                _remove(child)
+        return
+    for folder, _, files in os.walk(path):
+        for name in files:
+            if name.endswith(".partial") or (name.startswith(".") and name.endswith(".tmp")):
+                os.unlink(os.path.join(folder, name))
+
+
+def _leaf_differences(old, new, prefix: str) -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for key in sorted(set(old) | set(new), key=str):
+            out += _leaf_differences(old.get(key), new.get(key), f"{prefix}.{key}")
+        return out
+    return [] if old == new else [f"{prefix} {old!r} in the cache, {new!r} now"]
+
+
+def _describe_difference(old: dict, new: dict, keys: list[str]) -> str:
+    parts = []
+    for key in keys:
+        if key == "weights":
+
+            def sha(w):
+                return (w or {}).get("sha256", "none")[:12]
+
+            parts.append(
+                f"weights sha256 {sha(old.get(key))}… in the cache, {sha(new.get(key))}… now"
+            )
+        else:
+            parts += _leaf_differences(old.get(key), new.get(key), key)
+    return "; ".join(parts)
 
 
 class CacheWriter:
@@ -63,18 +197,27 @@ class CacheWriter:
         scale: the resolution scale the views were scaled by, recorded so that a
             later run at another scale is refused instead of mixed in.
         force: replace a store made from another image set or scale.
+        scene_attrs: extra ``scene`` attributes to record (input digests).
     """
 
     def __init__(
-        self, path: str | Path, scene: Scene | None, *, scale: float = 1.0, force: bool = False
+        self,
+        path: str | Path,
+        scene: Scene | None,
+        *,
+        scale: float = 1.0,
+        force: bool = False,
+        scene_attrs: dict | None = None,
     ):
         self.path = Path(path)
         self.scene = scene
         self.scale = float(scale)
         self.force = force
+        self.extra_scene_attrs = dict(scene_attrs or {})
         self.lock = StoreLock(self.path)
         self.notes: list[str] = []
         self.group = None
+        self._writing = False
 
     @classmethod
     def open_existing(cls, path: str | Path) -> CacheWriter:
@@ -85,15 +228,15 @@ class CacheWriter:
     # -- store ---------------------------------------------------------------
 
     def __enter__(self) -> CacheWriter:
-        exists = (self.path / "zarr.json").is_file()
-        if not exists and self.scene is None:
+        if not (self.path / "zarr.json").is_file() and self.scene is None:
             raise InputError(f"{self.path}: no cache there; run `priorbake run` first")
         self.lock.acquire()
         try:
-            if exists:
+            _clean_leftovers(self.path)
+            if (self.path / "zarr.json").is_file():
                 self._open()
             else:
-                self._create()
+                self._create(replace=False)
         except BaseException:
             self.lock.release()
             raise
@@ -114,46 +257,67 @@ class CacheWriter:
             "scale": self.scale,
             "split": scene.split,
             "has_sparse": scene.has_sparse,
+            **self.extra_scene_attrs,
         }
 
-    def _create(self) -> None:
+    def _create(self, *, replace: bool) -> None:
+        """Build the store in staging, then move it in with the root ``zarr.json`` last."""
         scene = self.scene
         if not scene.views:
             raise InputError(f"scene {scene.id}: no views to write")
-        self.path.mkdir(parents=True, exist_ok=True)
-        group = open_group(self.path, "a")
+        staging = self.path / STAGING / "store"
+        _remove(staging)
+        staging.mkdir(parents=True)
+        group = open_group(staging, "w")
         now = _now()
-        write_attrs(
-            "root", group, {"scene": self._scene_attrs(), "created": now, "updated": now}, self.path
-        )
-        n = len(scene.views)
+        attrs = {"scene": self._scene_attrs(), "created": now, "updated": now}
+        write_attrs("root", group, attrs, self.path)
         cams = group.require_group("cameras")
         cams.attrs["names"] = [v.name for v in scene.views]
         sizes = np.array([v.size for v in scene.views], dtype=np.int32)
         K = np.stack([np.asarray(v.K, dtype=np.float64) for v in scene.views])
         cfw = np.stack([np.asarray(v.cam_from_world, dtype=np.float64) for v in scene.views])
         for name, data in (("sizes", sizes), ("K", K), ("cam_from_world", cfw)):
-            arr = cams.create_array(
-                name, shape=data.shape, dtype=data.dtype, chunks=data.shape, overwrite=True
+            create_array(cams, name, shape=data.shape, dtype=data.dtype, chunks=data.shape)[...] = (
+                data
             )
-            arr[...] = data
         group.require_group("priors")
-        self.group = group
-        assert n == len(cams.attrs["names"])
+        if replace:
+            trash = self.path / STAGING / "trash"
+            trash.mkdir(parents=True, exist_ok=True)
+            for entry in ("zarr.json", "cameras", "priors"):  # zarr.json first: uncommitted
+                if (self.path / entry).exists():
+                    os.rename(self.path / entry, trash / entry)
+        for entry in ("cameras", "priors", "zarr.json"):  # zarr.json last: the commit
+            os.replace(staging / entry, self.path / entry)
+        _remove(self.path / STAGING)
+        self.group = open_group(self.path, "r+", consolidated=False)
+        self._writing = True
 
     def _open(self) -> None:
         group = open_group(self.path, "r+", consolidated=False)
         migrate_store(self.path, group)  # under the lock; refuses versions it cannot read
         attrs = read_element("root", dict(group.attrs.get("priorbake", {})), self.path).attrs
+        if "cameras" not in group or "priors" not in group:
+            raise InputError(
+                f"{self.path}: the store has no {'cameras' if 'cameras' not in group else 'priors'} "
+                f"group: it is damaged; rebake with --force or delete it"
+            )
         self.group = group
+        self.root_attrs = attrs
         if self.scene is not None:
             self._check_same_scene(attrs)
-            if self.group is not group:  # replaced by --force
-                return
+
+    def begin_write(self) -> None:
+        """Called before the first change: stamps ``updated``, which drops the consolidated
+        metadata, so a reader never trusts metadata that this run may make stale. A run
+        that is refused before it writes leaves the store as it was."""
+        if self._writing:
+            return
+        attrs = dict(self.group.attrs["priorbake"])
         attrs["updated"] = _now()
-        # Writing the root attributes drops the consolidated metadata, so a
-        # reader never trusts metadata that this run may make stale.
-        write_attrs("root", group, attrs, self.path)
+        write_attrs("root", self.group, attrs, self.path)
+        self._writing = True
 
     def _check_same_scene(self, attrs: dict) -> None:
         stored = attrs["scene"]
@@ -162,22 +326,33 @@ class CacheWriter:
         problem = None
         if names != [v.name for v in self.scene.views]:
             problem = f"its {len(names)} views are not this scene's {len(self.scene.views)} views"
+        elif float(stored["scale"]) != self.scale:
+            problem = (
+                f"it stores maps at --scale {stored['scale']}, not {self.scale}, and the cameras "
+                f"of every prior in it are at that scale"
+            )
         elif stored["images_digest"] != mine["images_digest"]:
             problem = "the images changed since it was written"
-        elif float(stored["scale"]) != self.scale:
-            problem = f"it stores maps at --scale {stored['scale']}, not {self.scale}"
+        else:
+            for key, what in (
+                ("poses_digest", "the camera poses"),
+                ("sparse_digest", "the sparse model"),
+            ):
+                if key in stored and key in mine and stored[key] != mine[key]:
+                    problem = f"{what} changed since it was written"
+                    break
         if problem is None:
             return
+        priors = sorted(self.group["priors"].group_keys())
+        drop = f"drop its priors {', '.join(priors)}" if priors else "replace it"
         if not self.force:
             raise InputError(
-                f"{self.path}: {problem}; pass --force to replace the cache, or another --cache-dir"
+                f"{self.path}: {problem}; --force would {drop}; or pass another --cache-dir"
             )
-        self.notes.append(f"replaced {self.path} ({problem})")
-        for child in self.path.iterdir():
-            if child.name == self.lock.path.name:
-                continue
-            shutil.rmtree(child) if child.is_dir() else child.unlink()
-        self._create()
+        self.notes.append(
+            f"replaced {self.path} ({problem}; dropped: {', '.join(priors) or 'none'})"
+        )
+        self._create(replace=True)
 
     @property
     def names(self) -> list[str]:
@@ -203,16 +378,17 @@ class CacheWriter:
         ``attrs`` is the model's provenance plus ``kind``, ``depth``, ``normal``
         and ``confidence`` sections. Reopening a group written with other
         provenance (:data:`PROVENANCE_KEYS`) is refused unless ``force``, which
-        starts the group over.
+        bakes a new group in staging and swaps it in at :meth:`PriorWriter.finish`;
+        until then the old group stays as it was.
         """
-        priors = self.group.require_group("priors")
+        priors = self.group["priors"]
         if name in priors:
             existing = dict(priors[name].attrs.get("priorbake_prior", {}))
             differs = [k for k in PROVENANCE_KEYS if existing.get(k) != attrs.get(k)]
             if not differs:
                 return PriorWriter(self, priors[name])
             if not force:
-                detail = _describe_difference(existing, attrs, differs[0])
+                detail = _describe_difference(existing, attrs, differs)
                 raise InputError(
                     f"{self.path}: prior '{name}' was written with other {', '.join(differs)} "
                     f"({detail}); pass --force to rebake it, or --name to keep both"
@@ -220,10 +396,10 @@ class CacheWriter:
             self.notes.append(
                 f"rebaking prior '{name}' from scratch (--force; {', '.join(differs)} changed)"
             )
-            del priors[name]
-        return self._create_prior(priors, name, attrs, has_depth, has_confidence)
+            return self._create_prior(name, attrs, has_depth, has_confidence, staged=True)
+        return self._create_prior(name, attrs, has_depth, has_confidence, staged=False)
 
-    def _create_prior(self, priors, name, attrs, has_depth, has_confidence) -> PriorWriter:
+    def _create_prior(self, name, attrs, has_depth, has_confidence, *, staged) -> PriorWriter:
         sizes = self.sizes
         n = len(sizes)
         width, height = int(sizes[:, 0].max()), int(sizes[:, 1].max())
@@ -242,9 +418,13 @@ class CacheWriter:
             "created": now,
             "updated": now,
         }
-        # Validated before anything is created.
-        read_element("prior", stamp("prior", full), self.path / "priors" / name)
-        group = priors.require_group(name)
+        where = self.path / "priors" / name
+        read_element("prior", stamp("prior", full), where)  # refused before anything is made
+        self.begin_write()
+        staging = self.path / STAGING / "priors" / name
+        _remove(staging)
+        staging.mkdir(parents=True)
+        group = open_group(staging, "w")
         for array in arrays:
             dtype = ARRAY_DTYPES[array]
             if array == "normal":
@@ -255,7 +435,8 @@ class CacheWriter:
                 shape, chunks = (n,), (1,)
             else:
                 shape, chunks = (n, height, width), (1, height, width)
-            group.create_array(
+            create_array(
+                group,
                 array,
                 shape=shape,
                 dtype=dtype,
@@ -263,35 +444,59 @@ class CacheWriter:
                 fill_value=_fill(dtype),
                 compressors=compressors(dtype),
             )
-        write_attrs("prior", group, full, self.path / "priors" / name)
-        return PriorWriter(self, group)
+        group.require_group("state")
+        write_attrs("prior", group, full, where)
+        if staged:
+            return PriorWriter(self, group, staged=staging)
+        os.rename(staging, where)  # the group appears whole
+        _drop_empty(staging.parent, staging.parent.parent)
+        return PriorWriter(self, self.group["priors"][name])
+
+    def commit_prior(self, name: str, staging: Path):
+        """Swap a staged prior group in for the one of the same name; returns the new group.
+
+        Where the kernel can exchange two paths atomically (Linux renameat2),
+        readers see the old group or the new one at every instant; elsewhere
+        the old group is moved aside first, and an interrupted swap is rolled
+        back when the store is next opened for writing.
+        """
+        where = self.path / "priors" / name
+        trash = self.path / STAGING / "trash" / "priors"
+        if where.exists() and _exchange(staging, where):
+            _remove(staging)  # now the old group
+            _drop_empty(staging.parent, staging.parent.parent)
+            return self.group["priors"][name]
+        trash.mkdir(parents=True, exist_ok=True)
+        if where.exists():
+            os.rename(where, trash / name)
+        os.rename(staging, where)
+        _remove(trash / name)
+        _drop_empty(trash, trash.parent, staging.parent, staging.parent.parent)
+        return self.group["priors"][name]
 
     def finish(self) -> None:
         """Consolidate metadata so readers open the store with one read."""
         consolidate(self.path)
 
 
-def _describe_difference(old: dict, new: dict, key: str) -> str:
-    if key == "weights":
-
-        def sha(w):
-            return (w or {}).get("sha256", "none")[:12]
-
-        return f"weights sha256 {sha(old.get(key))}… in the cache, {sha(new.get(key))}… now"
-    return f"{key} {old.get(key)!r} in the cache, {new.get(key)!r} now"
-
-
 class PriorWriter:
-    """Writes the views of one prior group."""
+    """Writes the views of one prior group, and their per-view state."""
 
-    def __init__(self, cache: CacheWriter, group):
+    def __init__(self, cache: CacheWriter, group, *, staged: Path | None = None):
         self.cache = cache
         self.group = group
-        self.name = group.basename
+        self.name = group.basename or Path(str(staged)).name
+        self.staged = staged
         self.sizes = cache.sizes
         self.names = cache.names
         self.arrays = set(group.attrs["priorbake_prior"]["arrays"])
         self._chunks = {name: ChunkWriter(group[name]) for name in self.arrays}
+        self._state: dict = {}
+        self._state_writers: dict = {}
+
+    @property
+    def where(self) -> Path:
+        return self.cache.path / "priors" / self.name
 
     @property
     def attrs(self) -> dict:
@@ -300,6 +505,84 @@ class PriorWriter:
     @property
     def done(self) -> np.ndarray:
         return read_flags(self.group["done"])
+
+    # -- per-view state --------------------------------------------------------
+
+    def _state_array(self, key: str, value=None):
+        array = self._state.get(key)
+        if array is not None:
+            return array
+        state = self.group.require_group("state")
+        if key in state:
+            array = state[key]
+        elif value is None:
+            return None
+        else:
+            dtype, fill = _STATE.get(key) or (
+                (str, "")
+                if isinstance(value, str)
+                else ("bool", False)
+                if isinstance(value, (bool, np.bool_))
+                else ("float64", np.nan)
+            )
+            self.cache.begin_write()
+            n = len(self.names)
+            array = create_array(
+                state,
+                key,
+                shape=(n,),
+                dtype=dtype,
+                chunks=(1,),
+                fill_value=fill,
+                compressors=None if dtype is str else compressors(str(np.dtype(dtype))),
+            )
+        self._state[key] = array
+        return array
+
+    def write_state(self, index: int, state: dict) -> None:
+        """Per-view state values (str, bool or number) into ``state/<key>`` arrays of shape (N,)."""
+        for key, value in state.items():
+            array = self._state_array(key, value)
+            if array.dtype.kind in "TUO":
+                array[index] = str(value)
+                continue
+            writer = self._state_writers.get(key)
+            if writer is None:
+                writer = self._state_writers[key] = ChunkWriter(array)
+            writer.write(index, np.asarray(value))
+
+    def read_state(self, key: str) -> np.ndarray | None:
+        """``state/<key>`` for every view (N,), or None when no view has it."""
+        array = self._state_array(key)
+        if array is None:
+            return None
+        if array.dtype.kind in "TUO":
+            return np.asarray(array[...], dtype=object)
+        return np.asarray(array[...])
+
+    def rows(self, key: str, shape: tuple[int, ...], dtype: str) -> _Rows:
+        """A per-view state array ``state/<key>`` of shape (N, *shape), one chunk per view."""
+        state = self.group.require_group("state")
+        if key not in state:
+            self.cache.begin_write()
+            n = len(self.names)
+            create_array(
+                state,
+                key,
+                shape=(n, *shape),
+                dtype=dtype,
+                chunks=(1, *shape),
+                fill_value=_fill(dtype),
+                compressors=compressors(dtype),
+            )
+        return _Rows(state[key])
+
+    def read_map(self, key: str, index: int) -> np.ndarray:
+        """A written map of view ``index`` at its own size, in the stored dtype."""
+        width, height = (int(s) for s in self.sizes[index])
+        return ChunkReader(self.group[key]).read(index)[:height, :width]
+
+    # -- views -------------------------------------------------------------------
 
     def write_view(
         self,
@@ -311,12 +594,15 @@ class PriorWriter:
         confidence_raw: np.ndarray | None = None,
         normal: np.ndarray | None = None,
         alignment: tuple[float, float, float] | np.ndarray | None = None,
+        state: dict | None = None,
         mark_done: bool = True,
     ) -> None:
         """Write one view's maps at its own size (h, w); they are NaN-padded to (H, W).
 
         Maps: depth, depth_model, confidence, confidence_raw (h, w); normal (h, w, 3);
         alignment (3,) = scale, shift, rmse. A map that is None is left as it is.
+        ``state`` holds per-view values (``{"method": "sparse"}``), written before
+        ``done``; a view marked done has its failure cleared.
         """
         width, height = (int(s) for s in self.sizes[index])
         maps = {
@@ -326,6 +612,7 @@ class PriorWriter:
             "confidence_raw": confidence_raw,
             "normal": normal,
         }
+        checked = {}
         for key, data in maps.items():
             if data is None:
                 continue
@@ -339,6 +626,9 @@ class PriorWriter:
                 raise ShapeError(
                     f"{key} of view {index} ({self.names[index]}): expected shape {expected}, got {data.shape}"
                 )
+            checked[key] = data
+        self.cache.begin_write()
+        for key, data in checked.items():
             chunks = self._chunks[key]
             padded = np.full(
                 chunks.chunk_shape if chunks.supported else self.group[key].shape[1:],
@@ -351,29 +641,60 @@ class PriorWriter:
             self._chunks["alignment"].write(
                 index, np.asarray(alignment, dtype=np.float64).reshape(1, 3)[0]
             )
+        state = dict(state or {})
+        if mark_done and self._state_array("failure") is not None:
+            state.setdefault("failure", "")
+            state.setdefault("failure_code", FAILURE_CODES["none"])
+        if state:
+            self.write_state(index, state)
         if mark_done:
             self._chunks["done"].write(index, np.ones((), dtype=bool))
 
-    def mark_failed(self, index: int, reason: str) -> None:
-        attrs = self.attrs
-        failed = dict(attrs.get("failed", {}))
-        failed[self.names[index]] = reason
-        self.update_attrs({"failed": failed})
+    def mark_failed(self, index: int, reason: str, code: str = "prediction") -> None:
+        """Record why view ``index`` has no maps; it is not done (and is retried by a rerun)."""
+        self.cache.begin_write()
+        self._chunks["done"].write(index, np.zeros((), dtype=bool))
+        self.write_state(index, {"failure": reason, "failure_code": FAILURE_CODES[code]})
 
-    def clear_failed(self, indices) -> None:
-        attrs = self.attrs
-        failed = dict(attrs.get("failed", {}))
-        for i in indices:
-            failed.pop(self.names[i], None)
-        if failed != attrs.get("failed", {}):
-            self.update_attrs({"failed": failed})
+    def failed(self) -> dict[str, str]:
+        """``{view name: reason}`` of the views not done that have a failure recorded."""
+        reasons = self.read_state("failure")
+        if reasons is None:
+            return {}
+        done = self.done
+        return {self.names[i]: str(r) for i, r in enumerate(reasons) if r and not done[i]}
 
     def update_attrs(self, update: dict) -> None:
+        self.cache.begin_write()
         attrs = {**self.attrs, **update, "updated": _now()}
-        write_attrs("prior", self.group, attrs, self.cache.path / "priors" / self.name)
+        write_attrs("prior", self.group, attrs, self.where)
 
-    def finish(self) -> str:
-        """Mark the group complete when every view is done; returns the status."""
+    def finish(self, *, commit: bool = True) -> str:
+        """Derive ``status`` and ``failed`` from the arrays and commit a staged group
+        (unless not ``commit``: a run that stopped). Returns the status."""
         status = "complete" if bool(self.done.all()) else "partial"
-        self.update_attrs({"status": status})
+        self.update_attrs({"status": status, "failed": self.failed()})
+        if commit and self.staged is not None:
+            self.group = self.cache.commit_prior(self.name, self.staged)
+            self._chunks = {name: ChunkWriter(self.group[name]) for name in self.arrays}
+            self._state, self._state_writers = {}, {}
+            self.staged = None
         return status
+
+
+class _Rows:
+    """One row per view of a state array, read and written whole."""
+
+    def __init__(self, array):
+        self.array = array
+        self._writer = ChunkWriter(array)
+        self._reader = ChunkReader(array)
+
+    def write(self, index: int, data: np.ndarray) -> None:
+        self._writer.write(index, data)
+
+    def read(self, index: int) -> np.ndarray:
+        return self._reader.read(index)
+
+    def clear(self, index: int) -> None:
+        self._writer.delete(index)

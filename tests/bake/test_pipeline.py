@@ -127,6 +127,12 @@ def test_interrupted_run_resumes_to_the_same_result(colmap_scene):
         for key in ("depth", "depth_model", "normal", "alignment"):
             np.testing.assert_array_equal(getattr(a[i], key), getattr(b[i], key))
 
+    def summary_attrs(prior):
+        return {k: v for k, v in prior.attrs.items() if k not in ("created", "updated")}
+
+    assert summary_attrs(b) == summary_attrs(a)
+    assert a.attrs["depth"]["alignment"]["views"] == {"sparse": 5}
+
 
 def _inf_on_black(path):
     """DA2 I/O whose depth is x_norm / (x_norm + mean/std) = r * (...) / r: Inf where red is 0."""

@@ -288,15 +288,58 @@ def test_context_views_report_how_much_windows_disagree(tmp_path):
     assert f"windows: {len(context)} views also run as context" in shown.output
 
 
-def test_context_check_measures_relative_difference():
+def test_context_check_measures_relative_difference(tmp_path):
     from priorbake.bake.pipeline import _ContextCheck
+    from priorbake.cache import CacheWriter
     from priorbake.models.base import Batch
+    from tests.cache.test_cache import ATTRS, make_scene
 
-    check = _ContextCheck([Batch(run=[0, 1], write=[0]), Batch(run=[1, 0], write=[1])])
+    scene = make_scene(tmp_path / "scene", sizes=((40, 30), (40, 30)))
+    batches = [Batch(run=[0, 1], write=[0]), Batch(run=[1, 0], write=[1])]
     written = np.full((30, 40), 2.0, dtype=np.float32)
-    check.context(0, written * 1.1)  # seen as context before it is written
-    check.own(0, written)
-    check.own(1, written)
-    check.context(1, written * 0.95)
-    assert check.results[0] == [pytest.approx(0.1, rel=1e-5)]
-    assert check.results[1] == [pytest.approx(0.05, rel=1e-5)]
+    with CacheWriter(tmp_path / "c.zarr", scene) as cw:
+        pw = cw.prior("p", ATTRS)
+        check = _ContextCheck(batches, pw, pw.done)
+        check.context(0, batches[1], written * 1.1)  # seen as context before it is written
+        pw.write_view(1, depth=written, depth_model=written)
+        check.own(1, written)
+        pw.write_view(0, depth=written, depth_model=written)
+        check.own(0, written)
+        # A resumed run: view 1 is in the store, its thumbnail is read back.
+        again = _ContextCheck(batches, pw, pw.done)
+        again.context(1, batches[0], written * 0.95)
+        assert check.values.read(0)[0] == pytest.approx(0.1, rel=1e-5)
+        assert again.values.read(1)[0] == pytest.approx(0.05, rel=1e-5)
+        assert not np.isfinite(check.pending.read(0)).any()  # resolved, so dropped
+
+
+def _attrs_without_timestamps(prior) -> dict:
+    return {k: v for k, v in prior.attrs.items() if k not in ("created", "updated")}
+
+
+def test_a_resumed_windowed_bake_ends_with_the_attributes_of_an_uninterrupted_one(tmp_path):
+    from tests.bake.test_pipeline import Interrupting
+
+    info = write_colmap_scene(
+        tmp_path / "scenes" / "seams",
+        n_views=10,
+        size=(48, 36),
+        image_mode="inverse_depth",
+        n_points=300,
+    )
+    scene = load_scene(info.root)
+    weights = inverse_depth_model(tmp_path / "m.onnx", info, scale=0.37, offset=0.8)
+
+    def model():
+        return VGGTModel.load(weights, "cpu", max_frames=4, context=2)
+
+    bake(scene, model(), tmp_path / "whole.zarr")
+    with pytest.raises(KeyboardInterrupt):
+        bake(scene, Interrupting(model(), after=2), tmp_path / "split.zarr")
+    bake(scene, model(), tmp_path / "split.zarr")
+    whole = priorbake.open_cache(tmp_path / "whole.zarr").prior("vggt")
+    split = priorbake.open_cache(tmp_path / "split.zarr").prior("vggt")
+    assert whole.attrs["windows"]["context_disagreement"]["views"]
+    assert _attrs_without_timestamps(split) == _attrs_without_timestamps(whole)
+    for key in ("method", "context_disagreement"):
+        np.testing.assert_array_equal(split.state(key), whole.state(key))

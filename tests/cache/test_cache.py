@@ -178,7 +178,8 @@ def test_changed_images_refused(tmp_path, scene):
     with pytest.raises(InputError) as err, CacheWriter(path, scene):
         pass
     assert str(err.value) == (
-        f"{path}: the images changed since it was written; pass --force to replace the cache, or another --cache-dir"
+        f"{path}: the images changed since it was written; --force would drop its priors p; "
+        "or pass another --cache-dir"
     )
     assert not (path / LOCK_NAME).exists()
 
@@ -261,7 +262,10 @@ def test_consolidated_after_finish_and_dropped_while_writing(tmp_path, scene):
     path = tmp_path / "c.zarr"
     write_all(path, scene)
     assert "consolidated_metadata" in json.loads((path / "zarr.json").read_text())
-    with CacheWriter(path, scene):
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", ATTRS, has_confidence=True)  # reopened to resume: nothing written
+        assert "consolidated_metadata" in json.loads((path / "zarr.json").read_text())
+        pw.write_view(0, **maps_for(scene.views[0], 0))
         assert json.loads((path / "zarr.json").read_text()).get("consolidated_metadata") is None
 
 

@@ -103,11 +103,11 @@ def test_released_lock_file_unlinked_under_a_waiter_is_not_shared(tmp_path):
 
 
 def test_simultaneous_runs_one_writes_the_other_exits_2(tmp_path):
-    # The winner holds the lock for its whole bake (about a second with this
-    # stand-in), far longer than the two starts can differ by.
+    # The winner holds the lock for its whole bake (seconds with this
+    # stand-in, longer on a loaded machine), far longer than the two starts can differ by.
     write_colmap_scene(tmp_path / "data" / "dtu" / "scan1", n_views=8, size=(160, 120), n_points=60)
     (tmp_path / "models").mkdir()
-    conv_standin(tmp_path / "models" / "depth-anything-v2.onnx", width=16, layers=2)
+    conv_standin(tmp_path / "models" / "depth-anything-v2.onnx", width=32, layers=4)
     pairs = 2
     at = instant(4.0 + pairs)
     procs = []

@@ -167,17 +167,24 @@ def test_missing_image_named_by_model(project):
     assert info.names[1] in last_line(result) and last_line(result).startswith("Error: ")
 
 
-def test_corrupt_image_keeps_written_views(project):
+def test_truncated_image_fails_that_view_and_the_others_bake(project):
     info, root = project
     path = info.image_dir / info.names[2]
     path.write_bytes(path.read_bytes()[:60])  # truncated PNG
     result = run("run", "--model", "depth-anything-v2", "--scene", "dtu/scan1")
-    assert result.exit_code == 2
-    assert last_line(result).startswith("Error: ") and info.names[2] in last_line(result)
+    assert result.exit_code == 1, result.output
+    assert last_line(result) == (
+        "Error: 1 of 4 views failed (listed above; the others are written): fix the cause and "
+        "rerun to retry them"
+    )
+    assert "Traceback" not in result.output
     import priorbake
 
-    done = priorbake.open_cache("cache/dtu/scan1.zarr").prior("depth-anything-v2").done
-    assert done[:2].all() and not done[2]
+    prior = priorbake.open_cache("cache/dtu/scan1.zarr").prior("depth-anything-v2")
+    assert prior.done.tolist() == [True, True, False, True]
+    reason = f"{path}: the image file is truncated or corrupt; re-extract or re-download it"
+    assert prior.attrs["failed"] == {info.names[2]: reason}
+    assert prior.attrs["status"] == "partial"
 
 
 def test_locked_cache(project):

@@ -1,0 +1,202 @@
+"""Commit last: a kill at any instant leaves the old state or the new; a refused run writes nothing."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from priorbake.cache import CacheWriter, open_cache
+from priorbake.cache.lock import LOCK_NAME
+from priorbake.errors import InputError
+from tests.cache.test_cache import ATTRS, make_scene, maps_for
+
+TIMESTAMPS = {"created", "updated"}
+
+
+class Killed(BaseException):
+    """Stands for SIGKILL: nothing after it runs, and no handler catches it."""
+
+
+@contextlib.contextmanager
+def killed_at(k: int | None):
+    """Raise :class:`Killed` at the k-th file commit (os.rename / os.replace), zarr's included."""
+    real = {"rename": os.rename, "replace": os.replace}
+    calls = [0]
+
+    def wrap(name):
+        def step(*args, **kwargs):
+            calls[0] += 1
+            if k is not None and calls[0] == k:
+                raise Killed
+            return real[name](*args, **kwargs)
+
+        return step
+
+    os.rename, os.replace = wrap("rename"), wrap("replace")
+    try:
+        yield calls
+    finally:
+        os.rename, os.replace = real["rename"], real["replace"]
+
+
+def bake(path, scene, attrs=ATTRS, *, force=False, seed=0, views=None):
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", attrs, has_confidence=True, force=force)
+        for i in range(len(scene.views)) if views is None else views:
+            if not pw.done[i]:
+                pw.write_view(i, **maps_for(scene.views[i], i + seed), state={"method": "sparse"})
+        status = pw.finish()
+        cw.finish()
+    return status
+
+
+def snapshot(path: Path) -> dict:
+    """Every array's values and every attribute except timestamps."""
+    out = {}
+    cache = open_cache(path)
+    out["root"] = {k: v for k, v in cache.attrs.items() if k not in TIMESTAMPS}
+    for name in cache.priors:
+        prior = cache.prior(name)
+        out[name] = {k: v for k, v in prior.attrs.items() if k not in TIMESTAMPS}
+        for i in range(len(prior)):
+            view = prior[i]
+            for key in ("depth", "depth_model", "confidence", "normal", "alignment"):
+                value = getattr(view, key)
+                out[(name, i, key)] = None if value is None else value.tobytes()
+        out[(name, "method")] = list(prior.state("method"))
+    return out
+
+
+@pytest.fixture
+def scene(tmp_path):
+    return make_scene(tmp_path / "scene")
+
+
+def test_a_kill_at_every_step_of_store_and_prior_creation_then_a_rerun_completes(tmp_path, scene):
+    reference = tmp_path / "ref.zarr"
+    with killed_at(None) as calls:
+        bake(reference, scene, views=[])
+    steps = calls[0]
+    assert steps >= 8
+    bake(reference, scene)
+    expected = snapshot(reference)
+    for k in range(1, steps + 1):
+        path = tmp_path / f"k{k}.zarr"
+        with pytest.raises(Killed), killed_at(k):
+            bake(path, scene, views=[])
+        with contextlib.suppress(InputError):  # before the commit there is no cache yet
+            assert open_cache(path).priors in ([], ["p"])
+        assert bake(path, scene) == "complete"
+        assert snapshot(path) == expected, k
+        assert not (path / ".staging").exists()
+
+
+def test_an_interrupted_force_rebake_leaves_the_old_prior_readable(tmp_path, scene):
+    other = {**ATTRS, "options": {"max_frames": 8}}
+    reference = tmp_path / "ref.zarr"
+    bake(reference, scene)
+    before = snapshot(reference)
+    with killed_at(None) as calls:
+        bake(reference, scene, other, force=True, seed=10)
+    after = snapshot(reference)
+    assert after != before
+    steps = calls[0]
+    # Every step of the swap at the end, a sample of the view writes before it
+    # (bench/faults.py kills at every step).
+    for k in sorted(set(range(1, steps - 8, 7)) | set(range(steps - 8, steps + 1))):
+        path = tmp_path / f"k{k}.zarr"
+        bake(path, scene)
+        with pytest.raises(Killed), killed_at(k):
+            bake(path, scene, other, force=True, seed=10)
+        assert snapshot(path) in (before, after), k  # the old prior, or the new whole
+        assert bake(path, scene, other, force=True, seed=10) == "complete"
+        assert snapshot(path) == after, k
+
+
+def test_force_never_touches_another_prior(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    bake(path, scene)
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("q", ATTRS)
+        pw.write_view(0, depth=np.ones((6, 8), np.float32))
+        pw.finish()
+        cw.finish()
+    q = (path / "priors" / "q" / "depth" / "c" / "0" / "0" / "0").read_bytes()
+    bake(path, scene, {**ATTRS, "options": {"max_frames": 8}}, force=True)
+    assert open_cache(path).priors == ["p", "q"]
+    assert (path / "priors" / "q" / "depth" / "c" / "0" / "0" / "0").read_bytes() == q
+
+
+def _metadata(path: Path) -> dict:
+    return {p: p.read_bytes() for p in sorted(path.rglob("zarr.json"))}
+
+
+def test_a_refused_run_writes_nothing_and_names_only_the_keys_that_differ(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    bake(path, scene)
+    before = _metadata(path)
+    other = {
+        **ATTRS,
+        "options": {"max_frames": 8, "context": None},
+        "preprocess": {"mode": "pad"},
+    }
+    with pytest.raises(InputError) as err:
+        bake(path, scene, other)
+    assert str(err.value) == (
+        f"{path}: prior 'p' was written with other options (options.context None in the cache, "
+        "None now; options.max_frames 4 in the cache, 8 now); pass --force to rebake it, or "
+        "--name to keep both"
+    ).replace("options.context None in the cache, None now; ", "")
+    assert _metadata(path) == before
+    assert not (path / LOCK_NAME).exists()
+
+
+def test_a_changed_scale_is_refused_with_the_reason_and_what_force_would_drop(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    bake(path, scene)
+    before = _metadata(path)
+    with pytest.raises(InputError) as err, CacheWriter(path, scene, scale=0.5):
+        pass
+    assert str(err.value) == (
+        f"{path}: it stores maps at --scale 1.0, not 0.5, and the cameras of every prior in it "
+        "are at that scale; --force would drop its priors p; or pass another --cache-dir"
+    )
+    assert _metadata(path) == before
+
+
+def test_stale_temporary_files_are_removed_when_a_store_is_opened_for_writing(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    bake(path, scene)
+    chunk_dir = path / "priors" / "p" / "depth" / "c" / "0" / "0"
+    leftovers = [
+        chunk_dir / ".0.12345.tmp",
+        path / "priors" / "p" / "zarr.abc123.partial",
+        path / ".staging" / "priors" / "p" / "zarr.json",
+    ]
+    for leftover in leftovers:
+        leftover.parent.mkdir(parents=True, exist_ok=True)
+        leftover.write_bytes(b"half")
+    with CacheWriter(path, scene):
+        pass
+    assert not any(p.exists() for p in leftovers) and not (path / ".staging").exists()
+    assert open_cache(path).prior("p").done.all()
+
+
+def test_a_reader_during_creation_gets_one_line(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    with CacheWriter(path, scene):
+        shutil.rmtree(path / "cameras")  # as if the store were still uncommitted
+        (path / "zarr.json").unlink()
+        with pytest.raises(InputError) as err:
+            open_cache(path)
+        holder = json.loads((path / LOCK_NAME).read_text())
+    assert str(err.value) == (
+        f"{path}: the cache is being created by a running priorbake (pid {holder['pid']} on "
+        f"{holder['host']}); open it when that run has finished"
+    )
