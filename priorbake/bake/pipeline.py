@@ -400,6 +400,11 @@ def _bake(
             force=force,
         )
         summary.notes.extend(n for n in cache.notes if n not in summary.notes)
+        damaged = prior.repair_damaged()
+        if damaged:
+            summary.notes.append(
+                f"baking {len(damaged)} views again whose chunks are damaged: {', '.join(damaged)}"
+            )
         done = prior.done
         todo = [(b, [i for i in b.write if not done[i]]) for b in batches]
         todo = [(b, w) for b, w in todo if w]

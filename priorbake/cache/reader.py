@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from priorbake.cache.integrity import camera_problems, damaged_views
 from priorbake.cache.lock import lock_holder
 from priorbake.cache.store import ChunkReader, as_float32, open_group, read_flags
 from priorbake.cache.versions import NeedsMigration, read_element
@@ -63,6 +64,11 @@ class Cache:
         self.group = group
         self.attrs = root.attrs
         self.version = root.version
+        problems = camera_problems(group["cameras"]) if "cameras" in group else []
+        if problems:
+            raise InputError(
+                f"{problems[0]}; rerun `priorbake run` on the scene to write the cameras again"
+            )
         try:
             cams = group["cameras"]
             self.names: list[str] = list(cams.attrs["names"])
@@ -134,17 +140,43 @@ class Prior:
         )
         self.attrs = element.attrs
         self.version = element.version
+        self.complete_views = element.version >= (1, 1)
         self.arrays = set(self.attrs["arrays"])
         self._readers: dict[str, ChunkReader] = {}
 
     def _chunk_reader(self, name: str) -> ChunkReader:
         reader = self._readers.get(name)
         if reader is None:
-            reader = self._readers[name] = ChunkReader(self.group[name])
+            reader = self._readers[name] = ChunkReader(self.group[name], self.cache.names)
         return reader
 
     def _chunk(self, name: str, index: int) -> np.ndarray:
-        return self._chunk_reader(name).read(index)
+        # Every chunk of a view marked done exists (format 1.1): a missing one is damage.
+        required = self.complete_views and bool(self.done[index])
+        return self._chunk_reader(name).read(index, required=required)
+
+    @property
+    def alignment(self) -> np.ndarray:
+        """(N, 3) float64 scale, shift, rmse per view (NaN for views not done)."""
+        out = np.full((len(self), 3), np.nan)
+        for i in np.flatnonzero(self.done):
+            out[i] = np.asarray(self._chunk("alignment", int(i)), dtype=np.float64).reshape(3)
+        return out
+
+    def validate_chunks(self) -> list[str]:
+        """Decode every chunk of the views marked done; one problem per damaged chunk.
+
+        Damaged views count as not done for this object from then on, so that
+        reports built on it skip them instead of raising.
+        """
+        damaged = damaged_views(
+            self.group, self.cache.names, decode=True, complete_views=self.complete_views
+        )
+        if damaged:
+            done = self.done.copy()
+            done[list(damaged)] = False
+            self.__dict__["done"] = done
+        return [problem for i in sorted(damaged) for problem in damaged[i]]
 
     @cached_property
     def done(self) -> np.ndarray:
@@ -237,7 +269,7 @@ class Prior:
             K=self.cache.K[i].copy(),
             cam_from_world=self.cache.cam_from_world[i].copy(),
             alignment=np.asarray(self._chunk("alignment", i), dtype=np.float64).reshape(3),
-            done=bool(np.asarray(self._chunk("done", i)).reshape(-1)[0]),
+            done=bool(self.done[i]),
             loader=load,
         )
 

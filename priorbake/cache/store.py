@@ -8,16 +8,18 @@ import warnings
 from pathlib import Path
 
 import cv2
+import google_crc32c
 import numpy as np
 import zarr
 from numcodecs import Blosc, blosc
-from zarr.codecs import BloscCodec, BytesCodec
+from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
 from priorbake.errors import InputError
 
 __all__ = [
     "ChunkReader",
+    "DamagedChunkError",
     "ChunkWriter",
     "as_float32",
     "compressors",
@@ -43,18 +45,28 @@ def as_float32(x: np.ndarray) -> np.ndarray:
 
 
 def compressors(dtype: str) -> list:
-    """Blosc-LZ4 with byte shuffle: priors are smooth fields with NaN padding, and
-    shuffling the bytes of floats is what makes them compress; LZ4 decodes
-    several times faster than zstd for a few percent more bytes, and trainers
-    read far more often than priorbake writes (bench/bench_reader.py)."""
+    """Blosc-LZ4 with byte shuffle, then zarr's crc32c checksum of the chunk.
+
+    Priors are smooth fields with NaN padding, and shuffling the bytes of
+    floats is what makes them compress; LZ4 decodes several times faster than
+    zstd for a few percent more bytes, and trainers read far more often than
+    priorbake writes (bench/bench_reader.py). The checksum makes a corrupt or
+    truncated chunk an error instead of wrong values."""
     if dtype == "bool":
-        return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle")]
-    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
+        return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle"), Crc32cCodec()]
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
 
 
 def create_array(group: zarr.Group, name: str, **kwargs):
-    """An array of ``group`` as priorbake stores every array (``zarr.Group.create_array`` arguments)."""
-    return group.create_array(name, **kwargs)
+    """An array of ``group`` as priorbake stores every array (``zarr.Group.create_array`` arguments).
+
+    Every chunk carries a crc32c checksum (``compressors`` defaults to zstd +
+    crc32c), and every chunk is written even when it equals the fill value, so
+    a missing chunk of a written view is damage, never an empty map.
+    """
+    if kwargs.get("compressors") is None:
+        kwargs["compressors"] = [ZstdCodec(level=3), Crc32cCodec()]
+    return group.create_array(name, config={"write_empty_chunks": True}, **kwargs)
 
 
 def open_group(path: Path, mode: str, *, consolidated: bool | None = None) -> zarr.Group:
@@ -78,39 +90,52 @@ def consolidate(path: Path) -> None:
         zarr.consolidate_metadata(str(path))
 
 
+class DamagedChunkError(InputError):
+    """A chunk file that is missing, truncated or fails its checksum."""
+
+
 class _DirectChunks:
     """Whole view chunks of a local store, read and written straight from their files.
 
     zarr-python's per-chunk machinery (an event loop round trip and several
     buffer copies) costs more than encoding or decoding a Blosc chunk of a
     view; for the layout priorbake writes (one chunk per view, bytes + Blosc
-    codecs, a local directory store) the cache handles the chunk files itself,
-    byte for byte as zarr would (a test compares them). Any other array goes
-    through zarr (``supported`` is False).
+    (+ crc32c) codecs, a local directory store) the cache handles the chunk
+    files itself, byte for byte as zarr would (a test compares them). Any other
+    array goes through zarr (``supported`` is False).
+
+    ``names`` (view names) only serve the message of a damaged chunk.
     """
 
-    def __init__(self, array):
+    def __init__(self, array, names: list[str] | None = None):
         self.array = array
+        self.names = names
         meta = array.metadata
         codecs = list(getattr(meta, "codecs", ()))
         store = array.store_path.store
         chunks = tuple(meta.chunk_grid.chunk_shape)
-        self.dtype = np.dtype(str(array.dtype))
-        self.supported = (
-            isinstance(store, LocalStore)
-            and len(codecs) == 2
-            and isinstance(codecs[0], BytesCodec)
-            and (codecs[0].endian is None or codecs[0].endian.value == sys.byteorder)
-            and isinstance(codecs[1], BloscCodec)
-            and chunks[0] == 1
-            and chunks[1:] == tuple(array.shape)[1:]
-        )
-        if self.supported:
-            blosc_codec = codecs[1]
+        self.dtype = np.dtype(str(array.dtype)) if array.dtype.kind not in "TUO" else None
+        self.local = isinstance(store, LocalStore)
+        # zarr's crc32c codec, when last, appends the checksum of every chunk's bytes.
+        self.crc = bool(codecs) and isinstance(codecs[-1], Crc32cCodec)
+        inner = codecs[:-1] if self.crc else codecs
+        self.per_view = bool(chunks) and chunks[0] == 1 and chunks[1:] == tuple(array.shape)[1:]
+        self.chunk_shape = tuple(array.shape)[1:]
+        if self.local:
             self.root = Path(store.root) / array.store_path.path
             self.encoding = meta.chunk_key_encoding
-            self.chunk_shape = tuple(array.shape)[1:]
+        self.supported = (
+            self.local
+            and self.per_view
+            and len(inner) == 2
+            and isinstance(inner[0], BytesCodec)
+            and (inner[0].endian is None or inner[0].endian.value == sys.byteorder)
+            and isinstance(inner[1], BloscCodec)
+        )
+        if self.supported:
+            blosc_codec = inner[1]
             self.fill = meta.fill_value
+            self.nbytes = self.dtype.itemsize * int(np.prod(self.chunk_shape, dtype=np.int64))
             self.codec = Blosc(
                 cname=blosc_codec.cname.value,
                 clevel=blosc_codec.clevel,
@@ -121,18 +146,50 @@ class _DirectChunks:
     def path(self, index: int) -> Path:
         return self.root / self.encoding.encode_chunk_key((index,) + (0,) * len(self.chunk_shape))
 
+    def damaged(self, index: int, what: str) -> DamagedChunkError:
+        view = f"view {index}" + (f" ({self.names[index]})" if self.names else "")
+        return DamagedChunkError(
+            f"{self.root}: the chunk of {view} {what}; rerun `priorbake run` on the scene to "
+            f"re-bake the view"
+        )
 
-class ChunkReader(_DirectChunks):
-    def read(self, index: int) -> np.ndarray:
-        """The chunk of view ``index`` (its trailing shape) in the stored dtype."""
-        if not self.supported:
-            return np.asarray(self.array[index])
+    def verify(self, index: int, *, required: bool) -> memoryview | None:
+        """The chunk's bytes without their checksum, checked; None when absent and not required."""
         try:
             raw = self.path(index).read_bytes()
         except FileNotFoundError:
-            # zarr writes no chunk that equals the fill value.
+            if required:
+                raise self.damaged(index, "is missing") from None
+            return None
+        if not self.crc:
+            return memoryview(raw)
+        if len(raw) < 4 or google_crc32c.value(memoryview(raw)[:-4]) != int.from_bytes(
+            raw[-4:], "little"
+        ):
+            raise self.damaged(index, "fails its crc32c checksum (corrupt or truncated)")
+        return memoryview(raw)[:-4]
+
+
+class ChunkReader(_DirectChunks):
+    def read(self, index: int, *, required: bool = False) -> np.ndarray:
+        """The chunk of view ``index`` (its trailing shape) in the stored dtype.
+
+        A missing chunk is the fill value unless ``required`` (a view marked
+        done has every chunk: priorbake writes empty chunks too); a chunk
+        that fails its checksum or does not decode raises :class:`DamagedChunkError`.
+        """
+        if not self.supported:
+            return np.asarray(self.array[index])
+        raw = self.verify(index, required=required)
+        if raw is None:
             return np.full(self.chunk_shape, self.fill, dtype=self.dtype)
-        return np.frombuffer(blosc.decompress(raw), dtype=self.dtype).reshape(self.chunk_shape)
+        try:
+            data = blosc.decompress(raw)
+        except Exception:
+            raise self.damaged(index, "does not decompress") from None
+        if len(data) != self.nbytes:
+            raise self.damaged(index, f"holds {len(data)} bytes, not {self.nbytes}")
+        return np.frombuffer(data, dtype=self.dtype).reshape(self.chunk_shape)
 
 
 def read_flags(array) -> np.ndarray:
@@ -150,7 +207,10 @@ def read_flags(array) -> np.ndarray:
         return flags
     for entry in os.scandir(folder):
         if entry.name.isdigit() and int(entry.name) < len(flags):
-            flags[int(entry.name)] = bool(reader.read(int(entry.name)))
+            try:
+                flags[int(entry.name)] = bool(reader.read(int(entry.name)))
+            except DamagedChunkError:
+                pass  # a damaged flag is no record of completion: the view is baked again
     return flags
 
 
@@ -171,8 +231,15 @@ class ChunkWriter(_DirectChunks):
         path.parent.mkdir(parents=True, exist_ok=True)
         # Write then rename, so an interrupted write never leaves half a chunk.
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(self.codec.encode(data))
-        os.replace(tmp, path)
+        encoded = self.codec.encode(data)
+        if self.crc:
+            encoded = encoded + google_crc32c.value(encoded).to_bytes(4, "little")
+        try:
+            tmp.write_bytes(encoded)
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # a full disk leaves no half chunk behind
+            raise
 
     def delete(self, index: int) -> None:
         """Drop the chunk of view ``index``: it reads as the fill value."""

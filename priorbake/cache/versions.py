@@ -222,6 +222,9 @@ def migrate_store(path: Path, root_group) -> bool:
             group = priors[name]
             attrs = dict(group.attrs.get(ATTRS_KEY["prior"], {}))
             upgraded = _upgrade("prior", attrs, group, Path(path) / "priors" / name, root_version)
+            if upgraded is None and "version" not in attrs:
+                # Made explicit before the root is restamped by a newer writer.
+                upgraded = {**attrs, "version": root_version}
             if upgraded is not None:
                 group.attrs[ATTRS_KEY["prior"]] = upgraded
                 changed = True
@@ -246,8 +249,10 @@ def _root_0_to_1(attrs: dict, group) -> dict:
 def _prior_0_to_1(attrs: dict, group) -> dict:
     # Format 0.x priors did not list their arrays, status or failed views:
     # they are read off the group.
+    from priorbake.cache.integrity import complete_done_views
     from priorbake.cache.store import read_flags
 
+    complete_done_views(group)
     arrays = sorted(group.array_keys())
     done = read_flags(group["done"]) if "done" in arrays else None
     attrs.setdefault("arrays", arrays)

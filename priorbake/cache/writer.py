@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from priorbake.cache.integrity import camera_problems, complete_done_views, damaged_views
 from priorbake.cache.layout import ARRAY_DTYPES
 from priorbake.cache.lock import StoreLock
 from priorbake.cache.store import (
@@ -271,16 +272,8 @@ class CacheWriter:
         group = open_group(staging, "w")
         now = _now()
         attrs = {"scene": self._scene_attrs(), "created": now, "updated": now}
-        write_attrs("root", group, attrs, self.path)
-        cams = group.require_group("cameras")
-        cams.attrs["names"] = [v.name for v in scene.views]
-        sizes = np.array([v.size for v in scene.views], dtype=np.int32)
-        K = np.stack([np.asarray(v.K, dtype=np.float64) for v in scene.views])
-        cfw = np.stack([np.asarray(v.cam_from_world, dtype=np.float64) for v in scene.views])
-        for name, data in (("sizes", sizes), ("K", K), ("cam_from_world", cfw)):
-            create_array(cams, name, shape=data.shape, dtype=data.dtype, chunks=data.shape)[...] = (
-                data
-            )
+        self.root_attrs = write_attrs("root", group, attrs, self.path)
+        self._write_cameras(group.require_group("cameras"))
         group.require_group("priors")
         if replace:
             trash = self.path / STAGING / "trash"
@@ -293,6 +286,18 @@ class CacheWriter:
         _remove(self.path / STAGING)
         self.group = open_group(self.path, "r+", consolidated=False)
         self._writing = True
+
+    def _write_cameras(self, cams) -> None:
+        scene = self.scene
+        cams.attrs["names"] = [v.name for v in scene.views]
+        sizes = np.array([v.size for v in scene.views], dtype=np.int32)
+        K = np.stack([np.asarray(v.K, dtype=np.float64) for v in scene.views])
+        cfw = np.stack([np.asarray(v.cam_from_world, dtype=np.float64) for v in scene.views])
+        for name, data in (("sizes", sizes), ("K", K), ("cam_from_world", cfw)):
+            array = create_array(
+                cams, name, shape=data.shape, dtype=data.dtype, chunks=data.shape, overwrite=True
+            )
+            array[...] = data
 
     def _open(self) -> None:
         group = open_group(self.path, "r+", consolidated=False)
@@ -307,6 +312,16 @@ class CacheWriter:
         self.root_attrs = attrs
         if self.scene is not None:
             self._check_same_scene(attrs)
+        problems = camera_problems(group["cameras"])
+        if problems and self.scene is None:
+            raise InputError(
+                f"{problems[0]}; rerun `priorbake run` on the scene to write the cameras again"
+            )
+        if problems:
+            # The scene matched the store's digests: its cameras are the ones recorded.
+            self.begin_write()
+            self._write_cameras(group.require_group("cameras"))
+            self.notes.append(f"wrote the cameras again ({'; '.join(problems)})")
 
     def begin_write(self) -> None:
         """Called before the first change: stamps ``updated``, which drops the consolidated
@@ -386,6 +401,13 @@ class CacheWriter:
             existing = dict(priors[name].attrs.get("priorbake_prior", {}))
             differs = [k for k in PROVENANCE_KEYS if existing.get(k) != attrs.get(k)]
             if not differs:
+                where = self.path / "priors" / name
+                version = read_element(
+                    "prior", existing, where, default_version=self.root_attrs["version"]
+                ).version
+                if version < (1, 1):  # before the writer restamps it 1.1
+                    self.begin_write()
+                    complete_done_views(priors[name])
                 return PriorWriter(self, priors[name])
             if not force:
                 detail = _describe_difference(existing, attrs, differs)
@@ -648,6 +670,15 @@ class PriorWriter:
         if state:
             self.write_state(index, state)
         if mark_done:
+            # Every chunk of a done view exists (a map not given is written as
+            # its fill value), so that a missing chunk is known to be damage.
+            for key, chunks in self._chunks.items():
+                if key != "done" and key not in checked and chunks.supported:
+                    if key != "alignment" or alignment is None:
+                        if not chunks.path(index).exists():
+                            chunks.write(
+                                index, np.full(chunks.chunk_shape, chunks.fill, chunks.dtype)
+                            )
             self._chunks["done"].write(index, np.ones((), dtype=bool))
 
     def mark_failed(self, index: int, reason: str, code: str = "prediction") -> None:
@@ -655,6 +686,17 @@ class PriorWriter:
         self.cache.begin_write()
         self._chunks["done"].write(index, np.zeros((), dtype=bool))
         self.write_state(index, {"failure": reason, "failure_code": FAILURE_CODES[code]})
+
+    def repair_damaged(self) -> list[str]:
+        """Mark the written views whose chunks fail their checksum as not done (to be baked
+        again); returns their names."""
+        version = read_element("prior", self.attrs, self.where).version
+        damaged = damaged_views(
+            self.group, self.names, decode=False, complete_views=version >= (1, 1)
+        )
+        for i, problems in sorted(damaged.items()):
+            self.mark_failed(i, problems[0], "damaged")
+        return [self.names[i] for i in sorted(damaged)]
 
     def failed(self) -> dict[str, str]:
         """``{view name: reason}`` of the views not done that have a failure recorded."""

@@ -45,7 +45,7 @@ def _prior_report(prior: Prior) -> dict:
         ):
             if data is not None:
                 out.append(data.ravel()[:: max(1, data.size // 20000)])
-    alignment = np.asarray(prior.group["alignment"][...], dtype=np.float64)
+    alignment = prior.alignment
     rmse = alignment[:, 2]
     per_view = [
         {
@@ -155,6 +155,8 @@ def inspect_cache(path: str | Path, *, validate: bool = False) -> dict:
     problems = []
     for name in cache.priors:
         prior = cache.prior(name)
+        if validate:  # first: damaged views then count as not done below
+            problems.extend(prior.validate_chunks())
         report["priors"][name] = _prior_report(prior)
         if validate:
             problems.extend(validate_prior(cache, prior))

@@ -194,3 +194,23 @@ def test_every_element_is_stamped_by_the_wrapper(tmp_path, scene):
         assert attrs["version"] == versions.VERSION
         assert attrs["writer"] == {"name": "priorbake", "version": priorbake.__version__}
     assert (root["format"], prior["format"]) == ("priorbake-cache", "priorbake-prior")
+
+
+def test_a_1_0_prior_with_a_map_left_out_reads_and_a_writer_completes_it(tmp_path, scene):
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    _tamper(path, ".", "1.0")
+    meta_path = path / "priors" / "p" / "zarr.json"
+    meta = json.loads(meta_path.read_text())
+    for key in ("version", "format", "writer"):
+        meta["attributes"]["priorbake_prior"].pop(key)
+    meta_path.write_text(json.dumps(meta))
+    (path / "priors" / "p" / "alignment" / "c" / "1" / "0").unlink()  # 1.0 writers could omit it
+    prior = open_cache(path).prior("p")
+    assert prior.version == (1, 0) and np.isnan(prior[1].alignment).all()
+    with CacheWriter(path, scene) as cw:
+        cw.prior("p", ATTRS).finish()
+        cw.finish()
+    prior = open_cache(path).prior("p")
+    assert prior.version == (1, 1) and prior.validate_chunks() == []
+    assert np.isnan(prior[1].alignment).all()

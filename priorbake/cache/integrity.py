@@ -1,0 +1,115 @@
+"""Checks of a store's chunks: what `inspect --validate`, readers and reruns call.
+
+Every chunk priorbake writes carries zarr's crc32c checksum, and every chunk of
+a view marked done exists, so damage is found without trusting values: a
+missing chunk, a checksum that does not match (corrupt or truncated bytes) or
+a chunk that does not decode. Checks name the array and the view.
+"""
+
+from __future__ import annotations
+
+import google_crc32c
+import numpy as np
+
+from priorbake.cache.store import ChunkReader, DamagedChunkError
+
+__all__ = ["camera_problems", "complete_done_views", "damaged_views"]
+
+_CAMERAS = ("sizes", "K", "cam_from_world")
+
+
+def camera_problems(cameras) -> list[str]:
+    """Problems of the ``cameras`` group's arrays (each one chunk): missing or failing its checksum."""
+    problems = []
+    for name in _CAMERAS:
+        if name not in cameras:
+            problems.append(f"cameras/{name} is missing")
+            continue
+        reader = ChunkReader(cameras[name])
+        if not reader.local:
+            continue
+        key = reader.encoding.encode_chunk_key((0,) * len(cameras[name].shape))
+        path = reader.root / key
+        try:
+            raw = path.read_bytes()
+        except FileNotFoundError:
+            problems.append(f"{reader.root}: its chunk is missing")
+            continue
+        if reader.crc:
+            if len(raw) < 4 or google_crc32c.value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
+                problems.append(f"{reader.root}: its chunk fails its crc32c checksum")
+    return problems
+
+
+def _state_arrays(group) -> list:
+    if "state" not in group:
+        return []
+    state = group["state"]
+    return [state[k] for k in sorted(state.array_keys())]
+
+
+def damaged_views(
+    group, names: list[str], *, decode: bool = True, complete_views: bool = True
+) -> dict[int, list[str]]:
+    """``{view index: [what is damaged]}`` for the views of a prior group.
+
+    A view counts as written when its ``done`` chunk says so; its chunks of every
+    map and ``alignment`` must then exist, and they and its per-view state
+    chunks must pass their checksum (and, with ``decode``, decompress to the right size). A ``done``
+    chunk that is damaged itself is reported too. Without ``decode`` only the
+    checksums are computed: what a rerun does before it decides what to bake.
+    """
+    done_reader = ChunkReader(group["done"], names)
+    damaged: dict[int, list[str]] = {}
+    done = np.zeros(len(names), dtype=bool)
+    for i in range(len(names)):
+        try:
+            raw = done_reader.read(i) if done_reader.supported else group["done"][i]
+            done[i] = bool(np.asarray(raw).reshape(-1)[0])
+        except DamagedChunkError as exc:
+            damaged.setdefault(i, []).append(str(exc))
+    maps = [
+        (ChunkReader(group[k], names), complete_views)
+        for k in sorted(group.array_keys())
+        if k != "done"
+    ]
+    # A state array may be added after some views were written: a missing
+    # chunk there is "not recorded", and only chunks that exist are checked.
+    state = [(ChunkReader(a, names), False) for a in _state_arrays(group)]
+    for reader, required in maps + state:
+        if not (reader.local and reader.per_view):
+            continue
+        for i in np.flatnonzero(done):
+            try:
+                if decode and reader.supported:
+                    reader.read(int(i), required=required)
+                else:
+                    reader.verify(int(i), required=required)
+            except DamagedChunkError as exc:
+                damaged.setdefault(int(i), []).append(str(exc))
+    return damaged
+
+
+def complete_done_views(group) -> int:
+    """Write the fill value for every missing map chunk of a view marked done.
+
+    Format 1.1 keeps every chunk of a done view, so that a missing chunk is
+    damage; a prior written before (whose writers could leave a map out) is
+    brought there when a writer opens it, under the lock. Returns the number
+    of chunks written.
+    """
+    from priorbake.cache.store import ChunkWriter, read_flags
+
+    done = read_flags(group["done"])
+    written = 0
+    for key in sorted(group.array_keys()):
+        if key == "done":
+            continue
+        writer = ChunkWriter(group[key])
+        if not writer.supported:
+            continue
+        for i in np.flatnonzero(done):
+            if not writer.path(int(i)).exists():
+                writer.write(int(i), np.full(writer.chunk_shape, writer.fill, writer.dtype))
+                written += 1
+    return written
