@@ -30,6 +30,7 @@ from priorbake.bake.align import (
     pass_similarity,
     scene_depth,
 )
+from priorbake.bake.provenance import image_digests, scene_digests
 from priorbake.cache.writer import CacheWriter, PriorWriter
 from priorbake.errors import InputError
 from priorbake.geometry.confidence import normalize_confidence
@@ -226,6 +227,7 @@ class _Writer(threading.Thread):
         # holds a whole pass's outputs.
         self.inbox: queue.Queue = queue.Queue(maxsize=1)
         self.error: BaseException | None = None
+        self.image_digests: np.ndarray | None = None
         self.seams: _ContextCheck | None = None
 
     def run(self) -> None:
@@ -282,6 +284,7 @@ class _Writer(threading.Thread):
                 state={
                     "method": out.method,
                     "normal_source": "model" if pred.normal is not None else "depth",
+                    "image_sha256": self.image_digests[i],
                 },
             )
             self.summary.methods[out.method] = self.summary.methods.get(out.method, 0) + 1
@@ -354,6 +357,7 @@ def bake(
         # The first pass decodes while the store is opened: it is read-only work,
         # and most bakes start with it (a resumed one drops it unused).
         early = pool.submit(_decode, original, scene, model, batches[0]) if batches else None
+        digests = pool.submit(image_digests, original)
         return _bake(
             original,
             scene,
@@ -363,6 +367,7 @@ def bake(
             summary,
             pool,
             early,
+            digests,
             force=force,
             scale=scale,
             prefetch=prefetch,
@@ -381,6 +386,7 @@ def _bake(
     summary,
     pool,
     early,
+    digests,
     *,
     force,
     scale,
@@ -390,7 +396,8 @@ def _bake(
     started,
 ) -> BakeSummary:
     group_name = summary.prior
-    with CacheWriter(cache_path, scene, scale=scale, force=force) as cache:
+    inputs = scene_digests(original)
+    with CacheWriter(cache_path, scene, scale=scale, force=force, scene_attrs=inputs) as cache:
         summary.notes.extend(cache.notes)
         prior = cache.prior(
             group_name,
@@ -405,6 +412,13 @@ def _bake(
             summary.notes.append(
                 f"baking {len(damaged)} views again whose chunks are damaged: {', '.join(damaged)}"
             )
+        images = digests.result()
+        changed = _changed_images(prior, images)
+        if changed:
+            summary.notes.append(
+                f"baking {len(changed)} views again whose images changed since they were baked: "
+                + ", ".join(changed)
+            )
         done = prior.done
         todo = [(b, [i for i in b.write if not done[i]]) for b in batches]
         todo = [(b, w) for b, w in todo if w]
@@ -413,6 +427,7 @@ def _bake(
         if on_start is not None:
             on_start(to_write, summary.skipped)
         writer = _Writer(scene, model, prior, summary, progress)
+        writer.image_digests = images
         if model.depth_kind not in ("scene", "none") and any(
             set(b.run) - set(b.write) for b in batches
         ):
@@ -448,6 +463,23 @@ def _bake(
         cache.finish()
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+def _changed_images(prior: PriorWriter, images: np.ndarray) -> list[str]:
+    """Mark the done views whose image's sha256 differs from the one they were baked from
+    as not done; returns their names. Views baked before digests were recorded are kept."""
+    recorded = prior.read_rows("image_sha256")
+    if recorded is None:
+        return []
+    done = prior.done
+    changed = [
+        i
+        for i in np.flatnonzero(done)
+        if recorded[i].any() and not np.array_equal(recorded[i], images[i])
+    ]
+    for i in changed:
+        prior.mark_failed(int(i), "its image changed since it was baked", "input_changed")
+    return [prior.names[i] for i in changed]
 
 
 def _decode(original: Scene, scene: Scene, model: PriorModel, batch: Batch):

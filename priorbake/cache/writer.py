@@ -74,7 +74,8 @@ def _now() -> str:
 
 
 def _fill(dtype: str):
-    return False if dtype == "bool" else np.nan
+    kind = np.dtype(dtype).kind
+    return False if kind == "b" else np.nan if kind in "fc" else 0
 
 
 def write_attrs(kind: str, group, attrs: dict, where: Path) -> dict:
@@ -331,7 +332,9 @@ class CacheWriter:
             return
         attrs = dict(self.group.attrs["priorbake"])
         attrs["updated"] = _now()
-        write_attrs("root", self.group, attrs, self.path)
+        # Digests a store written before they were recorded gains now.
+        attrs["scene"] = {**self.extra_scene_attrs, **attrs["scene"]}
+        self.root_attrs = write_attrs("root", self.group, attrs, self.path)
         self._writing = True
 
     def _check_same_scene(self, attrs: dict) -> None:
@@ -515,6 +518,7 @@ class PriorWriter:
         self._chunks = {name: ChunkWriter(group[name]) for name in self.arrays}
         self._state: dict = {}
         self._state_writers: dict = {}
+        self._state_rows: dict = {}
 
     @property
     def where(self) -> Path:
@@ -564,6 +568,12 @@ class PriorWriter:
     def write_state(self, index: int, state: dict) -> None:
         """Per-view state values (str, bool or number) into ``state/<key>`` arrays of shape (N,)."""
         for key, value in state.items():
+            if isinstance(value, np.ndarray) and value.ndim >= 1:
+                rows = self._state_rows.get(key)
+                if rows is None:
+                    rows = self._state_rows[key] = self.rows(key, value.shape, str(value.dtype))
+                rows.write(index, value)
+                continue
             array = self._state_array(key, value)
             if array.dtype.kind in "TUO":
                 array[index] = str(value)
@@ -598,6 +608,14 @@ class PriorWriter:
                 compressors=compressors(dtype),
             )
         return _Rows(state[key])
+
+    def read_rows(self, key: str) -> np.ndarray | None:
+        """A per-view state array of rows (N, ...) as stored, or None when there is none."""
+        state = self.group.require_group("state")
+        if key not in state:
+            return None
+        reader = ChunkReader(state[key], self.names)
+        return np.stack([reader.read(i) for i in range(len(self.names))])
 
     def read_map(self, key: str, index: int) -> np.ndarray:
         """A written map of view ``index`` at its own size, in the stored dtype."""
@@ -719,7 +737,7 @@ class PriorWriter:
         if commit and self.staged is not None:
             self.group = self.cache.commit_prior(self.name, self.staged)
             self._chunks = {name: ChunkWriter(self.group[name]) for name in self.arrays}
-            self._state, self._state_writers = {}, {}
+            self._state, self._state_writers, self._state_rows = {}, {}, {}
             self.staged = None
         return status
 

@@ -67,6 +67,11 @@ def print_report(report: dict) -> None:
         f"scene {scene['id']} ({scene['layout']}) from {scene['source']}: {report['views']} views, "
         f"{report['size_range']['width'][1]}x{report['size_range']['height'][1]} max, scale {scene['scale']}, sparse points: {scene.get('has_sparse')}"
     )
+    if scene.get("poses_digest"):
+        out.print(
+            f"inputs: poses sha256 {scene['poses_digest'][:16]}…, sparse sha256 "
+            f"{scene['sparse_digest'][:16]}…, each image's sha256 in state/image_sha256"
+        )
     if not report["priors"]:
         out.print("no priors yet")
     for name, p in report["priors"].items():
