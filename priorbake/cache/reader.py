@@ -10,6 +10,7 @@ numpy arrays; a map the prior does not have is None.
 
 from __future__ import annotations
 
+import mmap
 import os
 from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property
@@ -17,14 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from priorbake.cache.layout import (
-    READABLE_MAJORS,
-    check_version,
-    validate_prior_attrs,
-    validate_root_attrs,
-)
-from priorbake.cache.migrate import upgrade
+from priorbake.cache.integrity import camera_problems, damaged_views
+from priorbake.cache.lock import lock_holder
 from priorbake.cache.store import ChunkReader, open_group, read_flags
+from priorbake.cache.versions import NeedsMigration, read_element
 from priorbake.errors import InputError
 
 __all__ = ["READ_THREADS", "Cache", "Prior", "PriorView", "open_cache"]
@@ -36,12 +33,28 @@ _MAPS = ("depth", "depth_model", "confidence", "confidence_raw", "normal")
 READ_THREADS = max(1, min(8, os.cpu_count() or 1))
 
 
+def _empty(shape: tuple, dtype) -> np.ndarray:
+    """An uninitialised array for a map, in its own anonymous memory map when large.
+
+    numpy asks the kernel for transparent huge pages for large arrays; where
+    first touching a huge page is slow (measured on this project's VMs: a
+    scene's maps took 2-7 x longer to fill than in 4 KiB pages, bench_reader.py)
+    that, not the decoding, sets the load time. A map's own mapping is faulted
+    in 4 KiB pages as it is decoded, and freed with the array.
+    """
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if nbytes < 1 << 21:
+        return np.empty(shape, dtype)
+    return np.frombuffer(mmap.mmap(-1, nbytes), dtype).reshape(shape)
+
+
 def _allocator(device):
     """``alloc(shape, dtype) -> (host, numpy view to decode into)`` and ``finish(host)``."""
     if device is None:
 
         def numpy_array(shape, dtype):
-            out = np.empty(shape, dtype)
+            out = _empty(shape, dtype)
             return out, out
 
         return numpy_array, lambda host: host
@@ -82,25 +95,48 @@ class Cache:
     def __init__(self, path: Path):
         self.path = Path(path)
         if not (self.path / "zarr.json").is_file():
+            holder = lock_holder(self.path)
+            if holder is not None:
+                raise InputError(
+                    f"{self.path}: the cache is being created by a running priorbake ({holder}); "
+                    f"open it when that run has finished"
+                )
             raise InputError(
                 f"{self.path}: no cache there; run `priorbake run` first or check the path"
             )
         group = open_group(self.path, "r")
-        attrs = dict(group.attrs.get("priorbake", {}))
-        major, minor = check_version(attrs, self.path)
-        if major < min(READABLE_MAJORS):
-            upgrade(self.path, (major, minor), min(READABLE_MAJORS))
+        try:
+            root = read_element("root", dict(group.attrs.get("priorbake", {})), self.path)
+            for name in sorted(group["priors"].group_keys()) if "priors" in group else []:
+                where = self.path / "priors" / name
+                attrs = dict(group["priors"][name].attrs.get("priorbake_prior", {}))
+                read_element("prior", attrs, where, default_version=root.attrs["version"])
+        except NeedsMigration:
+            # Written by an older priorbake: upgraded in place under the writer's lock.
+            from priorbake.cache.writer import migrate
+
+            migrate(self.path)
             group = open_group(self.path, "r")
-            attrs = dict(group.attrs["priorbake"])
-        validate_root_attrs(attrs, self.path)
+            root = read_element("root", dict(group.attrs.get("priorbake", {})), self.path)
         self.group = group
-        self.attrs = attrs
-        self.version = (major, minor)
-        cams = group["cameras"]
-        self.names: list[str] = list(cams.attrs["names"])
-        self.sizes = np.asarray(cams["sizes"][...], dtype=np.int32)
-        self.K = np.asarray(cams["K"][...], dtype=np.float64)
-        self.cam_from_world = np.asarray(cams["cam_from_world"][...], dtype=np.float64)
+        self.attrs = root.attrs
+        self.version = root.version
+        problems = camera_problems(group["cameras"]) if "cameras" in group else []
+        if problems:
+            raise InputError(
+                f"{problems[0]}; rerun `priorbake run` on the scene to write the cameras again"
+            )
+        try:
+            cams = group["cameras"]
+            self.names: list[str] = list(cams.attrs["names"])
+            self.sizes = np.asarray(cams["sizes"][...], dtype=np.int32)
+            self.K = np.asarray(cams["K"][...], dtype=np.float64)
+            self.cam_from_world = np.asarray(cams["cam_from_world"][...], dtype=np.float64)
+        except KeyError as exc:
+            raise InputError(
+                f"{self.path}: the store has no cameras ({exc}); it is damaged or was written "
+                f"by a run that did not commit: rerun `priorbake run` on it"
+            ) from None
 
     @property
     def scene(self) -> dict:
@@ -146,20 +182,60 @@ class Prior:
     def __init__(self, cache: Cache, name: str):
         self.cache = cache
         self.name = name
-        self.group = cache.group["priors"][name]
-        self.attrs = dict(self.group.attrs["priorbake_prior"])
-        validate_prior_attrs(self.attrs, cache.path / "priors" / name, cache.version[0])
+        try:
+            self.group = cache.group["priors"][name]
+        except KeyError:
+            raise InputError(
+                f"{cache.path}: prior '{name}' is being replaced by a running priorbake "
+                f"(`--force`); open the cache again"
+            ) from None
+        element = read_element(
+            "prior",
+            dict(self.group.attrs.get("priorbake_prior", {})),
+            cache.path / "priors" / name,
+            default_version=cache.attrs["version"],
+        )
+        self.attrs = element.attrs
+        self.version = element.version
+        self.complete_views = element.version >= (1, 1)
         self.arrays = set(self.attrs["arrays"])
         self._readers: dict[str, ChunkReader] = {}
 
     def _chunk_reader(self, name: str) -> ChunkReader:
         reader = self._readers.get(name)
         if reader is None:
-            reader = self._readers[name] = ChunkReader(self.group[name])
+            reader = self._readers[name] = ChunkReader(self.group[name], self.cache.names)
         return reader
 
     def _chunk(self, name: str, index: int) -> np.ndarray:
-        return self._chunk_reader(name).read(index)
+        return self._chunk_reader(name).read(index, required=self._required(index))
+
+    def _required(self, index: int) -> bool:
+        # Every chunk of a view marked done exists (format 1.1): a missing one is damage.
+        return self.complete_views and bool(self.done[index])
+
+    @property
+    def alignment(self) -> np.ndarray:
+        """(N, 3) float64 scale, shift, rmse per view (NaN for views not done)."""
+        out = np.full((len(self), 3), np.nan)
+        for i in np.flatnonzero(self.done):
+            out[i] = np.asarray(self._chunk("alignment", int(i)), dtype=np.float64).reshape(3)
+        return out
+
+    def validate_chunks(self) -> list[str]:
+        """Decode every chunk of the views marked done; one problem per damaged chunk.
+
+        Damaged views count as not done for this object from then on, so that
+        reports built on it skip them instead of raising.
+        """
+        damaged = damaged_views(
+            self.group, self.cache.names, decode=True, complete_views=self.complete_views
+        )
+        if damaged:
+            done = self.done.copy()
+            done[list(damaged)] = False
+            self.__dict__["done"] = done
+        return [problem for i in sorted(damaged) for problem in damaged[i]]
 
     @cached_property
     def done(self) -> np.ndarray:
@@ -168,6 +244,15 @@ class Prior:
     @property
     def names(self) -> list[str]:
         return self.cache.names
+
+    def state(self, key: str) -> np.ndarray | None:
+        """Per-view state ``state/<key>`` (N,): ``method``, ``failure``, ``failure_code``,
+        ``normal_source``, ...; None when the prior has none."""
+        if "state" not in self.group or key not in self.group["state"]:
+            return None
+        array = self.group["state"][key]
+        values = np.asarray(array[...])
+        return values.astype(object) if values.dtype.kind in "TUO" else values
 
     def __len__(self) -> int:
         return len(self.cache)
@@ -215,6 +300,7 @@ class Prior:
         indices = list(range(len(self))) if views is None else [self.cache.index(v) for v in views]
         present = [m for m in maps if m in self.arrays]
         readers = {name: self._chunk_reader(name) for name in present}
+        _ = self.done  # read once, before the decode threads ask for it
         allocate, finish = _allocator(device)
 
         def one(task):
@@ -225,7 +311,7 @@ class Prior:
             target = stored if dtype is None else np.dtype(dtype)
             shape = (height, width, 3) if name == "normal" else (height, width)
             host, view = allocate(shape, target)
-            reader.read_into(i, view)
+            reader.read_into(i, view, required=self._required(i))
             return finish(host)
 
         # Reads in flight overlap the disk with decoding (Blosc on a worker
@@ -250,8 +336,8 @@ class Prior:
         def load(name: str) -> np.ndarray | None:
             if name not in self.arrays:
                 return None
-            out = np.empty((height, width, 3) if name == "normal" else (height, width), np.float32)
-            self._chunk_reader(name).read_into(i, out)
+            out = _empty((height, width, 3) if name == "normal" else (height, width), np.float32)
+            self._chunk_reader(name).read_into(i, out, required=self._required(i))
             return out
 
         return PriorView(
@@ -261,7 +347,7 @@ class Prior:
             K=self.cache.K[i].copy(),
             cam_from_world=self.cache.cam_from_world[i].copy(),
             alignment=np.asarray(self._chunk("alignment", i), dtype=np.float64).reshape(3),
-            done=bool(np.asarray(self._chunk("done", i)).reshape(-1)[0]),
+            done=bool(self.done[i]),
             loader=load,
         )
 

@@ -9,21 +9,24 @@ import warnings
 from pathlib import Path
 
 import cv2
+import google_crc32c
 import numpy as np
 import zarr
 from numcodecs import Blosc, blosc
-from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec
+from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
 from priorbake.errors import InputError
 
 __all__ = [
     "ChunkReader",
+    "DamagedChunkError",
     "ChunkWriter",
     "as_float32",
     "compressors",
-    "copy_cast",
     "consolidate",
+    "copy_cast",
+    "create_array",
     "open_group",
     "read_flags",
 ]
@@ -38,94 +41,36 @@ blosc.use_threads = None
 blosc.set_nthreads(max(1, min(8, os.cpu_count() or 1)))
 
 
+def _as_rows(x: np.ndarray) -> np.ndarray:
+    """An (h, w) or (h, w, c) array as (h, w * c) (a view: rows stay as they are)."""
+    return x if x.ndim == 2 else x.reshape(x.shape[0], -1)
+
+
+def copy_cast(src: np.ndarray, out: np.ndarray) -> None:
+    """``out[...] = src`` with a cast; float16 -> float32 through OpenCV, whose
+    vectorised conversion is several times faster than numpy's here (exact)."""
+    if (
+        src.dtype == np.float16
+        and out.dtype == np.float32
+        and out.shape == src.shape
+        and out.flags.c_contiguous
+        and src.ndim in (2, 3)
+        and src.strides[-1] == src.itemsize
+        and (src.ndim == 2 or src.strides[1] == src.itemsize * src.shape[2])
+        and src.size
+    ):
+        dst = _as_rows(out)
+        got = cv2.multiply(_as_rows(src), 1.0, dst=dst, dtype=cv2.CV_32F)
+        if got is dst or np.shares_memory(got, dst):
+            return
+    np.copyto(out, src, casting="unsafe")
+
+
 def as_float32(x: np.ndarray) -> np.ndarray:
     """A float32 copy of a stored map (see :func:`copy_cast`)."""
     out = np.empty(x.shape, np.float32)
     copy_cast(x, out)
     return out
-
-
-def compressors(dtype: str) -> list:
-    """Blosc-LZ4 with byte shuffle: priors are smooth fields with NaN padding, and
-    shuffling the bytes of floats is what makes them compress; LZ4 decodes
-    several times faster than zstd for a few percent more bytes, and trainers
-    read far more often than priorbake writes (bench/bench_reader.py)."""
-    if dtype == "bool":
-        return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle"), Crc32cCodec()]
-    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
-
-
-def open_group(path: Path, mode: str, *, consolidated: bool | None = None) -> zarr.Group:
-    try:
-        return zarr.open_group(str(path), mode=mode, zarr_format=3, use_consolidated=consolidated)
-    except FileNotFoundError:
-        raise InputError(
-            f"{path}: no cache there; run `priorbake run` first or check the path"
-        ) from None
-    except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(
-            f"{path}: not a readable zarr v3 store ({exc}); pass the .zarr folder that `priorbake run` wrote"
-        ) from None
-
-
-def consolidate(path: Path) -> None:
-    # zarr warns that consolidated metadata is not in the v3 spec yet; the
-    # store stays readable without it, so the warning is noise for users.
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        zarr.consolidate_metadata(str(path))
-
-
-class _DirectChunks:
-    """Whole view chunks of a local store, read and written straight from their files.
-
-    zarr-python's per-chunk machinery (an event loop round trip and several
-    buffer copies) costs more than encoding or decoding a Blosc chunk of a
-    view; for the layout priorbake writes (one chunk per view, bytes + Blosc
-    codecs, optionally + crc32c, a local directory store) the cache handles the
-    chunk files itself, byte for byte as zarr would (a test compares them). Any
-    other array goes through zarr (``supported`` is False).
-    """
-
-    def __init__(self, array):
-        self.array = array
-        meta = array.metadata
-        codecs = list(getattr(meta, "codecs", ()))
-        store = array.store_path.store
-        chunks = tuple(meta.chunk_grid.chunk_shape)
-        self.checksum = bool(codecs) and isinstance(codecs[-1], Crc32cCodec)
-        inner = codecs[:-1] if self.checksum else codecs
-        self.supported = (
-            isinstance(store, LocalStore)
-            and len(inner) == 2
-            and isinstance(inner[0], BytesCodec)
-            and (inner[0].endian is None or inner[0].endian.value == sys.byteorder)
-            and isinstance(inner[1], BloscCodec)
-            and chunks[0] == 1
-            and chunks[1:] == tuple(array.shape)[1:]
-        )
-        if self.supported:
-            blosc_codec = inner[1]
-            self.root = Path(store.root) / array.store_path.path
-            self.encoding = meta.chunk_key_encoding
-            self.chunk_shape = tuple(array.shape)[1:]
-            self.dtype = np.dtype(str(array.dtype))
-            self.fill = meta.fill_value
-            self.codec = Blosc(
-                cname=blosc_codec.cname.value,
-                clevel=blosc_codec.clevel,
-                shuffle=_SHUFFLE[blosc_codec.shuffle.value],
-                blocksize=blosc_codec.blocksize,
-            )
-
-    def path(self, index: int) -> Path:
-        return self.root / self.encoding.encode_chunk_key((index,) + (0,) * len(self.chunk_shape))
-
-
-def _crc32c(data) -> bytes:
-    import google_crc32c  # zarr's crc32c codec uses it; imported where a checksum is read
-
-    return int(google_crc32c.value(data)).to_bytes(4, "little")
 
 
 class _Scratch(threading.local):
@@ -152,90 +97,192 @@ class _Scratch(threading.local):
 _SCRATCH = _Scratch()
 
 
-def _as_rows(x: np.ndarray) -> np.ndarray:
-    """An (h, w) or (h, w, c) array as (h, w * c) (a view: rows stay as they are)."""
-    return x if x.ndim == 2 else x.reshape(x.shape[0], -1)
+def compressors(dtype: str) -> list:
+    """Blosc-LZ4 with byte shuffle, then zarr's crc32c checksum of the chunk.
+
+    Priors are smooth fields with NaN padding, and shuffling the bytes of
+    floats is what makes them compress; LZ4 decodes several times faster than
+    zstd for a few percent more bytes, and trainers read far more often than
+    priorbake writes (bench/bench_reader.py). The checksum makes a corrupt or
+    truncated chunk an error instead of wrong values."""
+    if dtype == "bool":
+        return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle"), Crc32cCodec()]
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
 
 
-def copy_cast(src: np.ndarray, out: np.ndarray) -> None:
-    """``out[...] = src`` with a cast; float16 -> float32 through OpenCV, whose
-    vectorised conversion is several times faster than numpy's here."""
-    if (
-        src.dtype == np.float16
-        and out.dtype == np.float32
-        and out.flags.c_contiguous
-        and src.ndim in (2, 3)
-        and src.strides[-1] == src.itemsize
-        and (src.ndim == 2 or src.strides[1] == src.itemsize * src.shape[2])
-        and src.size
-    ):
-        dst = _as_rows(out)
-        got = cv2.multiply(_as_rows(src), 1.0, dst=dst, dtype=cv2.CV_32F)
-        if got is dst or np.shares_memory(got, dst):
-            return
-    np.copyto(out, src, casting="unsafe")
+def create_array(group: zarr.Group, name: str, **kwargs):
+    """An array of ``group`` as priorbake stores every array (``zarr.Group.create_array`` arguments).
+
+    Every chunk carries a crc32c checksum (``compressors`` defaults to zstd +
+    crc32c), and every chunk is written even when it equals the fill value, so
+    a missing chunk of a written view is damage, never an empty map.
+    """
+    if kwargs.get("compressors") is None:
+        kwargs["compressors"] = [ZstdCodec(level=3), Crc32cCodec()]
+    return group.create_array(name, config={"write_empty_chunks": True}, **kwargs)
+
+
+def open_group(path: Path, mode: str, *, consolidated: bool | None = None) -> zarr.Group:
+    try:
+        return zarr.open_group(str(path), mode=mode, zarr_format=3, use_consolidated=consolidated)
+    except FileNotFoundError:
+        raise InputError(
+            f"{path}: no cache there; run `priorbake run` first or check the path"
+        ) from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(
+            f"{path}: not a readable zarr v3 store ({exc}); pass the .zarr folder that `priorbake run` wrote"
+        ) from None
+
+
+def consolidate(path: Path) -> None:
+    # zarr warns that consolidated metadata is not in the v3 spec yet; the
+    # store stays readable without it, so the warning is noise for users.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        zarr.consolidate_metadata(str(path))
+
+
+class DamagedChunkError(InputError):
+    """A chunk file that is missing, truncated or fails its checksum."""
+
+
+class _DirectChunks:
+    """Whole view chunks of a local store, read and written straight from their files.
+
+    zarr-python's per-chunk machinery (an event loop round trip and several
+    buffer copies) costs more than encoding or decoding a Blosc chunk of a
+    view; for the layout priorbake writes (one chunk per view, bytes + Blosc
+    (+ crc32c) codecs, a local directory store) the cache handles the chunk
+    files itself, byte for byte as zarr would (a test compares them). Any other
+    array goes through zarr (``supported`` is False).
+
+    ``names`` (view names) only serve the message of a damaged chunk.
+    """
+
+    def __init__(self, array, names: list[str] | None = None):
+        self.array = array
+        self.names = names
+        meta = array.metadata
+        codecs = list(getattr(meta, "codecs", ()))
+        store = array.store_path.store
+        chunks = tuple(meta.chunk_grid.chunk_shape)
+        self.dtype = np.dtype(str(array.dtype)) if array.dtype.kind not in "TUO" else None
+        self.local = isinstance(store, LocalStore)
+        # zarr's crc32c codec, when last, appends the checksum of every chunk's bytes.
+        self.crc = bool(codecs) and isinstance(codecs[-1], Crc32cCodec)
+        inner = codecs[:-1] if self.crc else codecs
+        self.per_view = bool(chunks) and chunks[0] == 1 and chunks[1:] == tuple(array.shape)[1:]
+        self.chunk_shape = tuple(array.shape)[1:]
+        if self.local:
+            self.root = Path(store.root) / array.store_path.path
+            self.encoding = meta.chunk_key_encoding
+        self.supported = (
+            self.local
+            and self.per_view
+            and len(inner) == 2
+            and isinstance(inner[0], BytesCodec)
+            and (inner[0].endian is None or inner[0].endian.value == sys.byteorder)
+            and isinstance(inner[1], BloscCodec)
+        )
+        if self.supported:
+            blosc_codec = inner[1]
+            self.fill = meta.fill_value
+            self.nbytes = self.dtype.itemsize * int(np.prod(self.chunk_shape, dtype=np.int64))
+            self.codec = Blosc(
+                cname=blosc_codec.cname.value,
+                clevel=blosc_codec.clevel,
+                shuffle=_SHUFFLE[blosc_codec.shuffle.value],
+                blocksize=blosc_codec.blocksize,
+            )
+
+    def path(self, index: int) -> Path:
+        return self.root / self.encoding.encode_chunk_key((index,) + (0,) * len(self.chunk_shape))
+
+    def damaged(self, index: int, what: str) -> DamagedChunkError:
+        view = f"view {index}" + (f" ({self.names[index]})" if self.names else "")
+        return DamagedChunkError(
+            f"{self.root}: the chunk of {view} {what}; rerun `priorbake run` on the scene to "
+            f"re-bake the view"
+        )
+
+    def verify(self, index: int, *, required: bool) -> memoryview | None:
+        """The chunk's bytes without their checksum, checked; None when absent and not required.
+
+        The bytes are this thread's scratch buffer: valid until its next call.
+        """
+        try:
+            with open(self.path(index), "rb", buffering=0) as f:
+                raw = _SCRATCH.raw_view(os.fstat(f.fileno()).st_size)
+                raw = raw[: f.readinto(raw)]
+        except FileNotFoundError:
+            if required:
+                raise self.damaged(index, "is missing") from None
+            return None
+        if not self.crc:
+            return raw
+        if len(raw) < 4 or google_crc32c.value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
+            raise self.damaged(index, "fails its crc32c checksum (corrupt or truncated)")
+        return raw[:-4]
 
 
 class ChunkReader(_DirectChunks):
-    def _raw(self, index: int) -> memoryview | None:
-        """The encoded chunk of view ``index`` (checksum verified and stripped), or
-        None where zarr wrote no chunk (all fill value)."""
-        try:
-            with open(self.path(index), "rb", buffering=0) as f:
-                size = os.fstat(f.fileno()).st_size
-                raw = _SCRATCH.raw_view(size)
-                got = f.readinto(raw)
-        except FileNotFoundError:
-            return None
-        raw = raw[:got]
-        if self.checksum:
-            if len(raw) < 4 or _crc32c(raw[:-4]) != bytes(raw[-4:]):
-                raise InputError(
-                    f"{self.path(index)}: chunk checksum (crc32c) mismatch: the file is damaged; "
-                    f"rebake this view (`priorbake run` with --force, or delete the file and rerun)"
-                )
-            raw = raw[:-4]
-        return raw
+    def read(self, index: int, *, required: bool = False) -> np.ndarray:
+        """The chunk of view ``index`` (its trailing shape) in the stored dtype.
 
-    def read(self, index: int) -> np.ndarray:
-        """The chunk of view ``index`` (its trailing shape) in the stored dtype."""
+        A missing chunk is the fill value unless ``required`` (a view marked
+        done has every chunk: priorbake writes empty chunks too); a chunk
+        that fails its checksum or does not decode raises :class:`DamagedChunkError`.
+        """
         if not self.supported:
             return np.asarray(self.array[index])
-        out = np.empty(self.chunk_shape, self.dtype)
-        raw = self._raw(index)
+        raw = self.verify(index, required=required)
         if raw is None:
-            out[...] = self.fill
-        else:
-            blosc.decompress(raw, out)
+            return np.full(self.chunk_shape, self.fill, dtype=self.dtype)
+        out = np.empty(self.chunk_shape, self.dtype)
+        self._decompress(index, raw, out)
         return out
 
-    def read_into(self, index: int, out: np.ndarray) -> None:
+    def _decompress(self, index: int, raw: memoryview, out: np.ndarray) -> None:
+        # Blosc's 16-byte header holds the decompressed size at bytes 4-8 (little endian).
+        if len(raw) < 16:
+            raise self.damaged(index, "does not decompress")
+        nbytes = int.from_bytes(raw[4:8], "little")
+        if nbytes != self.nbytes:
+            raise self.damaged(index, f"holds {nbytes} bytes, not {self.nbytes}")
+        try:
+            blosc.decompress(raw, out)
+        except Exception:
+            raise self.damaged(index, "does not decompress") from None
+
+    def read_into(self, index: int, out: np.ndarray, *, required: bool = False) -> None:
         """Decode view ``index``'s chunk into ``out``, cropped to ``out``'s shape.
+
+        Full-size chunks of the stored dtype decode straight into ``out``;
+        others into this thread's scratch chunk, then one cast copy (no other
+        array of the chunk's size is made). ``required`` as for :meth:`read`.
 
         Args:
             index: the view.
             out: (h, w) or (h, w, C) array, h and w at most the chunk's, any
-                float dtype; written in place (no other array of its size is made).
+                float dtype; written in place.
         """
         h, w = out.shape[:2]
         if not self.supported:
             np.copyto(out, np.asarray(self.array[index])[:h, :w], casting="unsafe")
             return
-        if (
-            out.shape[2:] != self.chunk_shape[2:]
-            or h > self.chunk_shape[0]
-            or w > self.chunk_shape[1]
-        ):
-            raise ValueError(f"read_into: out has shape {out.shape}, chunks are {self.chunk_shape}")
-        raw = self._raw(index)
+        shape = self.chunk_shape
+        if out.shape[2:] != shape[2:] or h > shape[0] or w > shape[1]:
+            raise ValueError(f"read_into: out has shape {out.shape}, chunks are {shape}")
+        raw = self.verify(index, required=required)
         if raw is None:
             out[...] = self.fill
             return
-        if out.shape == self.chunk_shape and out.dtype == self.dtype and out.flags.c_contiguous:
-            blosc.decompress(raw, out)
+        if out.shape == shape and out.dtype == self.dtype and out.flags.c_contiguous:
+            self._decompress(index, raw, out)
             return
-        chunk = _SCRATCH.chunk(self.chunk_shape, self.dtype)
-        blosc.decompress(raw, chunk)
+        chunk = _SCRATCH.chunk(shape, self.dtype)
+        self._decompress(index, raw, chunk)
         copy_cast(chunk[:h, :w], out)
 
 
@@ -254,7 +301,10 @@ def read_flags(array) -> np.ndarray:
         return flags
     for entry in os.scandir(folder):
         if entry.name.isdigit() and int(entry.name) < len(flags):
-            flags[int(entry.name)] = bool(reader.read(int(entry.name)))
+            try:
+                flags[int(entry.name)] = bool(reader.read(int(entry.name)))
+            except DamagedChunkError:
+                pass  # a damaged flag is no record of completion: the view is baked again
     return flags
 
 
@@ -276,8 +326,20 @@ class ChunkWriter(_DirectChunks):
         # Write then rename, so an interrupted write never leaves half a chunk.
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         encoded = self.codec.encode(data)
-        with open(tmp, "wb") as f:
-            f.write(encoded)
-            if self.checksum:
-                f.write(_crc32c(encoded))
-        os.replace(tmp, path)
+        if self.crc:
+            encoded = encoded + google_crc32c.value(encoded).to_bytes(4, "little")
+        try:
+            tmp.write_bytes(encoded)
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # a full disk leaves no half chunk behind
+            raise
+
+    def delete(self, index: int) -> None:
+        """Drop the chunk of view ``index``: it reads as the fill value."""
+        if not self.supported:
+            self.array[index] = np.full(
+                self.array.shape[1:], self.array.fill_value, dtype=self.dtype
+            )
+            return
+        self.path(index).unlink(missing_ok=True)

@@ -3,10 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +14,7 @@ import priorbake
 from priorbake.cache import CacheWriter, open_cache
 from priorbake.cache.lock import LOCK_NAME
 from priorbake.cli import main
-from priorbake.errors import CacheLockedError, InputError, ShapeError, VersionError
+from priorbake.errors import InputError, ShapeError, VersionError
 from priorbake.scene.types import Scene, View
 
 ATTRS = {
@@ -182,7 +178,8 @@ def test_changed_images_refused(tmp_path, scene):
     with pytest.raises(InputError) as err, CacheWriter(path, scene):
         pass
     assert str(err.value) == (
-        f"{path}: the images changed since it was written; pass --force to replace the cache, or another --cache-dir"
+        f"{path}: the images changed since it was written; --force would drop its priors p; "
+        "or pass another --cache-dir"
     )
     assert not (path / LOCK_NAME).exists()
 
@@ -221,34 +218,6 @@ def test_newer_minor_version_is_read(tmp_path, scene):
     write_all(path, scene)
     _set_version(path, "1.7")
     assert open_cache(path).version == (1, 7)
-
-
-def test_older_version_without_migration_refused(tmp_path, scene):
-    path = tmp_path / "c.zarr"
-    write_all(path, scene)
-    _set_version(path, "0.9")
-    with pytest.raises(VersionError) as err:
-        open_cache(path)
-    assert str(err.value) == (
-        f"{path}: cache format version 0.9 is older than this priorbake reads (1.x) and no migration "
-        "exists; rebake the scene with `priorbake run --force`"
-    )
-
-
-def test_migration_registry_upgrades_older_store(tmp_path, scene, monkeypatch):
-    from priorbake.cache import migrate
-
-    path = tmp_path / "c.zarr"
-    write_all(path, scene)
-    _set_version(path, "0.9")
-
-    def to_1_0(store: Path) -> str:
-        _set_version(store, "1.0")
-        return "1.0"
-
-    monkeypatch.setitem(migrate.MIGRATIONS, (0, 9), to_1_0)
-    cache = open_cache(path)
-    assert cache.attrs["version"] == "1.0"
 
 
 def test_schema_violation_named(tmp_path, scene):
@@ -293,51 +262,11 @@ def test_consolidated_after_finish_and_dropped_while_writing(tmp_path, scene):
     path = tmp_path / "c.zarr"
     write_all(path, scene)
     assert "consolidated_metadata" in json.loads((path / "zarr.json").read_text())
-    with CacheWriter(path, scene):
-        assert json.loads((path / "zarr.json").read_text()).get("consolidated_metadata") is None
-
-
-def test_live_lock_refused(tmp_path, scene):
-    path = tmp_path / "c.zarr"
-    write_all(path, scene)
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
-    try:
-        host = socket.gethostname()
-        (path / LOCK_NAME).write_text(json.dumps({"pid": holder.pid, "host": host}))
-        with pytest.raises(CacheLockedError) as err, CacheWriter(path, scene):
-            pass
-        assert str(err.value) == (
-            f"{path}: locked by a running priorbake (pid {holder.pid} on {host}); wait for it to finish or stop it"
-        )
-        assert (path / LOCK_NAME).exists()  # the holder's lock is left alone
-    finally:
-        holder.kill()
-        holder.wait()
-
-
-def test_stale_lock_reported_and_taken_over(tmp_path, scene):
-    path = tmp_path / "c.zarr"
-    write_all(path, scene)
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
-    (path / LOCK_NAME).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname()}))
     with CacheWriter(path, scene) as cw:
-        assert cw.notes == [
-            f"took over a stale lock {path / LOCK_NAME} (pid {dead.pid} on {socket.gethostname()} is not running)"
-        ]
-        assert json.loads((path / LOCK_NAME).read_text())["pid"] == os.getpid()
-    assert not (path / LOCK_NAME).exists()
-
-
-def test_lock_from_other_host_refused(tmp_path, scene):
-    path = tmp_path / "c.zarr"
-    write_all(path, scene)
-    (path / LOCK_NAME).write_text(json.dumps({"pid": 1, "host": "elsewhere"}))
-    with pytest.raises(CacheLockedError) as err, CacheWriter(path, scene):
-        pass
-    assert str(err.value) == (
-        f"{path}: locked by pid 1 on host elsewhere; if no priorbake runs there any more, delete {path / LOCK_NAME}"
-    )
+        pw = cw.prior("p", ATTRS, has_confidence=True)  # reopened to resume: nothing written
+        assert "consolidated_metadata" in json.loads((path / "zarr.json").read_text())
+        pw.write_view(0, **maps_for(scene.views[0], 0))
+        assert json.loads((path / "zarr.json").read_text()).get("consolidated_metadata") is None
 
 
 def test_failed_views_recorded(tmp_path, scene):

@@ -75,7 +75,10 @@ def test_damaged_chunk_is_named(cache_path):
     np.testing.assert_array_equal(prior[0].depth, prior.load(("depth",), views=[0])["depth"][0])
     with pytest.raises(InputError) as err:
         prior[1].depth  # noqa: B018
-    assert str(err.value).startswith(f"{chunk}: chunk checksum (crc32c) mismatch")
+    assert str(err.value) == (
+        f"{path / 'priors' / 'p' / 'depth'}: the chunk of view 1 (0001.png) fails its crc32c "
+        f"checksum (corrupt or truncated); rerun `priorbake run` on the scene to re-bake the view"
+    )
     with pytest.raises(InputError):
         prior.load(("depth",))
     with pytest.raises(ValueError, match="checksum"):
