@@ -5,7 +5,9 @@ priorbake cache (depth float32, confidence and normals float16, one chunk per
 view, Blosc + crc32c), as per-view float32 ``.npy`` files (what trainers read
 today) and as per-view ``torch.save`` files of (1, H, W) float32 tensors
 (ConfidenceMattersGS's ``_depth.pt`` / ``_conf.pt``; normals as (3, H, W)).
-Then every view's three maps are loaded, each way, alternating, with the
+Then every view's three maps are loaded, each way, alternating, each load in
+a fresh process (imports done before its clock starts; what it loaded kept
+until the clock stops, as a trainer that loads a scene up front), with the
 files dropped from the page cache before each cold pass
 (``posix_fadvise(DONTNEED)`` on every file: a trainer starting on a scene it
 has not read since the bake) and kept for the warm passes.
@@ -203,6 +205,37 @@ def timed(fn, *args, cold_files=None) -> float:
     return seconds
 
 
+_CHILD = """
+import json, sys, time
+sys.path[:0] = [{root!r}, {bench!r}]
+import bench_reader as br
+from pathlib import Path
+args = json.loads(sys.argv[1])
+fn = getattr(br, args.pop(0))
+args[0] = Path(args[0])
+started = time.perf_counter()
+loaded = fn(*args)
+print(json.dumps({{"seconds": time.perf_counter() - started}}))
+"""
+
+
+def timed_fresh(fn, *args, cold_files=None) -> float:
+    """``fn(*args)`` timed in a fresh process (imports done before the clock starts),
+    as a trainer starting on a scene: no memory freed by an earlier load to reuse."""
+    import json
+    import subprocess
+
+    if cold_files is not None:
+        evict(cold_files)
+    here = Path(__file__).resolve().parent
+    code = _CHILD.format(root=str(here.parent), bench=str(here))
+    payload = json.dumps([fn.__name__, str(args[0]), *args[1:]])
+    out = subprocess.run(
+        [sys.executable, "-c", code, payload], capture_output=True, text=True, check=True
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])["seconds"]
+
+
 def blosc_chain(cname: str, clevel: int, shuffle: str):
     from zarr.codecs import BloscCodec, Crc32cCodec
 
@@ -288,7 +321,7 @@ def main() -> None:
             for mode in ("cold", "warm"):
                 for way, (fn, fargs, files) in ways.items():
                     cold = files if mode == "cold" else None
-                    results[(way, mode)].append(timed(fn, *fargs, cold_files=cold))
+                    results[(way, mode)].append(timed_fresh(fn, *fargs, cold_files=cold))
         print(
             f"{n} views {W}x{H} (1 in 7 {SMALL[0]}x{SMALL[1]}): depth + confidence + normals, "
             f"median of {args.repeats}, {os.cpu_count()} cores"
