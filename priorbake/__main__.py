@@ -1,5 +1,5 @@
 """``python -m priorbake``: the command line."""
 
-from priorbake.cli import main
+from priorbake.entry import main
 
 main()

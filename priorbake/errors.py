@@ -13,6 +13,7 @@ __all__ = [
     "PriorbakeError",
     "RunFailed",
     "ShapeError",
+    "Terminated",
     "VersionError",
 ]
 
@@ -46,3 +47,8 @@ class RunFailed(PriorbakeError):
     def __init__(self, message: str, failed: list[str]):
         super().__init__(message)
         self.failed = list(failed)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread by the CLI's handler: handled like Ctrl-C
+    (what was written is kept), exit code 143."""

@@ -39,7 +39,10 @@ from priorbake.models.base import Batch, BatchResult, PriorModel
 from priorbake.scene.images import LoadedImage, load_image
 from priorbake.scene.types import Scene, View
 
-__all__ = ["BakeSummary", "bake", "prior_attrs", "scale_scene"]
+__all__ = ["MIN_MAP_SIDE", "BakeSummary", "bake", "prior_attrs", "scale_scene"]
+
+#: The shortest side, in pixels, that a --scale may leave a view's maps.
+MIN_MAP_SIDE = 16
 
 _NOTE_UNALIGNED = (
     "not aligned to scene units (no sparse points{sim}): depth and alignment are NaN, "
@@ -75,6 +78,14 @@ def scale_scene(scene: Scene, scale: float) -> Scene:
         raise InputError(f"--scale must be in (0, 1], got {scale}")
     if scale == 1.0:
         return scene
+    smallest = min(scene.views, key=lambda v: min(v.size))
+    side = min(smallest.size) * scale
+    if round(side) < MIN_MAP_SIDE:
+        raise InputError(
+            f"--scale {scale} makes the maps of {smallest.name} {max(1, round(smallest.size[0] * scale))}x"
+            f"{max(1, round(smallest.size[1] * scale))} pixels, smaller than the {MIN_MAP_SIDE} "
+            f"pixels a side a prior needs; pass --scale {MIN_MAP_SIDE / min(smallest.size):.3g} or more"
+        )
     views = []
     for v in scene.views:
         size = (max(1, round(v.size[0] * scale)), max(1, round(v.size[1] * scale)))

@@ -245,6 +245,10 @@ class CacheWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            # Nothing staged survives a run that stopped (a rerun stages again).
+            with contextlib.suppress(OSError):
+                _remove(self.path / STAGING)
         self.lock.release()
 
     def _scene_attrs(self) -> dict:

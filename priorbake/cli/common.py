@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import shutil
 from contextlib import contextmanager
 
@@ -9,9 +10,20 @@ import click
 from rich.console import Console
 from rich.progress import TextColumn
 
-from priorbake.errors import InputError, PriorbakeError, RunFailed
+from priorbake.entry import INTERRUPTED, TERMINATED
+from priorbake.errors import InputError, PriorbakeError, RunFailed, Terminated
 
-__all__ = ["DEVICES", "Interrupted", "RateColumn", "UserError", "console", "out", "user_errors"]
+__all__ = [
+    "DEVICES",
+    "Interrupted",
+    "RateColumn",
+    "UserError",
+    "console",
+    "interrupted",
+    "os_error_line",
+    "out",
+    "user_errors",
+]
 
 console = Console(stderr=True, highlight=False)
 # Wide enough for the eval table; a terminal wider than this gets its own width.
@@ -27,9 +39,38 @@ class UserError(click.ClickException):
 
 
 class Interrupted(click.ClickException):
-    """Ctrl-C: what was written is kept; exit code 130 as for SIGINT."""
+    """Ctrl-C: what was written is kept; exit code 130 as for SIGINT (143 for SIGTERM)."""
 
     exit_code = 130
+
+    def __init__(self, message: str, exit_code: int = 130):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+def interrupted(exc: KeyboardInterrupt) -> Interrupted:
+    """The one line and exit code for Ctrl-C (130) or SIGTERM (143), at any moment."""
+    if isinstance(exc, Terminated):
+        return Interrupted(TERMINATED, 143)
+    return Interrupted(INTERRUPTED, 130)
+
+
+_OS_HINTS = {
+    errno.EROFS: "the file system is read-only: pass a writable --cache-dir",
+    errno.ENOSPC: "the disk is full: free space, then rerun the same command to resume",
+    errno.EDQUOT: "the disk quota is exceeded: free space, then rerun the same command to resume",
+    errno.EACCES: "permission denied: check the folder's permissions or pass another --cache-dir",
+    errno.EPERM: "permission denied: check the folder's permissions or pass another --cache-dir",
+    errno.EFBIG: "the file grew past the size this process may write (ulimit -f)",
+}
+
+
+def os_error_line(exc: OSError) -> str:
+    """``<path>: <what>; <what to do>`` for an OSError (the views already written are kept)."""
+    path = exc.filename if exc.filename is not None else "(unknown file)"
+    what = exc.strerror or exc.__class__.__name__
+    hint = _OS_HINTS.get(exc.errno, "check the path, then rerun the same command to resume")
+    return f"{path}: {what}; {hint} (the views already written are kept)"
 
 
 @contextmanager
@@ -43,6 +84,8 @@ def user_errors():
         raise click.ClickException(str(exc)) from None
     except PriorbakeError as exc:
         raise UserError(str(exc)) from None
+    except OSError as exc:
+        raise UserError(os_error_line(exc)) from None
 
 
 DEVICES = ["auto", "cpu", "cuda", "tensorrt", "coreml", "dml"]

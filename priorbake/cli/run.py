@@ -7,7 +7,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from priorbake.cli.common import DEVICES, Interrupted, RateColumn, console, out, user_errors
+from priorbake.cli.common import DEVICES, RateColumn, console, interrupted, out, user_errors
 from priorbake.errors import InputError, RunFailed
 
 
@@ -121,6 +121,9 @@ def run(
     dry_run,
 ):
     """Bake one model's priors for one scene into the cache."""
+    from priorbake.entry import import_pycolmap
+
+    import_pycolmap()  # before anything imports it with glog's SIGTERM handler
     from priorbake.bake.pipeline import bake
     from priorbake.cache.layout import store_path
     from priorbake.models.registry import load_model
@@ -173,11 +176,9 @@ def run(
                     progress=lambda n: progress.advance(task, n),
                     on_start=on_start,
                 )
-            except KeyboardInterrupt:
+            except KeyboardInterrupt as exc:
                 progress.stop()
-                raise Interrupted(
-                    "interrupted; the views written so far are kept: rerun the same command to resume"
-                ) from None
+                raise interrupted(exc) from None
         if confidence_mode == "consistency" and summary.status == "complete":
             from priorbake.derive.consistency import compute_consistency
 

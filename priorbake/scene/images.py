@@ -15,6 +15,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import simplejpeg
 
 from priorbake.errors import InputError
 
@@ -70,6 +71,34 @@ def _looks_truncated(data: bytes) -> bool:
     return False
 
 
+def _decode_jpeg_strict(data: bytes, path: Path) -> np.ndarray | None:
+    """A JPEG decoded by libjpeg-turbo with its warnings as errors, or None for colour
+    spaces it cannot convert (CMYK), which OpenCV decodes.
+
+    libjpeg recovers from garbled scan data ("Corrupt JPEG data: ...") with only a
+    warning and grey or smeared blocks; OpenCV prints the warning and returns the
+    image. simplejpeg's strict mode raises it instead, on the same decoder, whose
+    pixels equal OpenCV's (a test compares them).
+    """
+    try:
+        header = simplejpeg.decode_jpeg_header(data)
+    except ValueError as exc:
+        raise InputError(
+            f"{path}: the JPEG header is corrupt ({exc}); re-extract or re-download it"
+        ) from None
+    colorspace = header[2]
+    if colorspace not in ("YCbCr", "RGB", "Gray"):
+        return None
+    try:
+        if colorspace == "Gray":
+            return simplejpeg.decode_jpeg(data, colorspace="GRAY", strict=True)[:, :, 0]
+        return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True)
+    except ValueError as exc:
+        raise InputError(
+            f"{path}: the JPEG data is corrupt (libjpeg: {exc}); re-extract or re-download it"
+        ) from None
+
+
 def decode_image(path: str | Path) -> np.ndarray:
     """Decode an image file as stored (no EXIF rotation), channels in RGB(A) order.
 
@@ -86,6 +115,10 @@ def decode_image(path: str | Path) -> np.ndarray:
         raise InputError(
             f"{path}: the image file is truncated or corrupt; re-extract or re-download it"
         )
+    if data.startswith(b"\xff\xd8"):
+        rgb = _decode_jpeg_strict(data, path)
+        if rgb is not None:
+            return rgb
     image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None or image.size == 0:
         raise InputError(
