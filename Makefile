@@ -15,7 +15,7 @@ DTU_SCENES := $(addprefix dtu/scan,24 37 40 55 63 65 69 83 97 105 106 110 114 11
 TNT_SCENES := $(addprefix tnt/,Barn Caterpillar Courthouse Ignatius Meetingroom Truck)
 SHINY_SCENES := $(addprefix shiny_blender/,car coffee helmet toaster)
 
-.PHONY: install test test-fast lint demo bench priors dtu tnt shiny feed-cmgs clean
+.PHONY: install test test-fast lint demo bench faults priors dtu tnt shiny feed-cmgs clean
 
 install: $(VENV)/.installed
 
@@ -43,6 +43,12 @@ demo: install
 
 bench: install
 	for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+# Fault harness (not part of make test): kills, races, crashes at every step, chunk
+# damage, bad inputs. make faults FAULT_ARGS="--kills 5 --pairs 8" for a shorter run.
+FAULT_ARGS ?=
+faults: install
+	$(BIN)/python bench/faults.py $(FAULT_ARGS)
 
 # make priors MODEL=vggt SCENES="dtu/scan24 dtu/scan37" [RUN_ARGS="--max-frames 16"]
 # A scene whose prior is complete in the cache is skipped; scenes run in parallel under make -j.

@@ -369,23 +369,28 @@ def bake(
         # and most bakes start with it (a resumed one drops it unused).
         early = pool.submit(_decode, original, scene, model, batches[0]) if batches else None
         digests = pool.submit(image_digests, original)
-        return _bake(
-            original,
-            scene,
-            model,
-            batches,
-            cache_path,
-            summary,
-            pool,
-            early,
-            digests,
-            force=force,
-            scale=scale,
-            prefetch=prefetch,
-            progress=progress,
-            on_start=on_start,
-            started=started,
-        )
+        try:
+            return _bake(
+                original,
+                scene,
+                model,
+                batches,
+                cache_path,
+                summary,
+                pool,
+                early,
+                digests,
+                force=force,
+                scale=scale,
+                prefetch=prefetch,
+                progress=progress,
+                on_start=on_start,
+                started=started,
+            )
+        except OSError as exc:
+            if exc.filename is None:  # zarr's writes name no file: the store is the one
+                raise OSError(exc.errno, exc.strerror, str(cache_path)) from exc
+            raise
 
 
 def _bake(

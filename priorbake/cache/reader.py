@@ -192,7 +192,13 @@ class Prior:
         if "state" not in self.group or key not in self.group["state"]:
             return None
         array = self.group["state"][key]
-        values = np.asarray(array[...])
+        try:
+            values = np.asarray(array[...])
+        except ValueError:  # zarr's crc32c codec: name the view whose chunk fails
+            reader = ChunkReader(array, self.cache.names)
+            for i in range(len(self)):
+                reader.verify(i, required=False)
+            raise
         return values.astype(object) if values.dtype.kind in "TUO" else values
 
     def __len__(self) -> int:

@@ -237,8 +237,10 @@ class ChunkWriter(_DirectChunks):
         try:
             tmp.write_bytes(encoded)
             os.replace(tmp, path)
-        except BaseException:
+        except BaseException as exc:
             tmp.unlink(missing_ok=True)  # a full disk leaves no half chunk behind
+            if isinstance(exc, OSError) and exc.filename is None:
+                raise OSError(exc.errno, exc.strerror, str(path)) from exc
             raise
 
     def delete(self, index: int) -> None:

@@ -473,7 +473,11 @@ class CacheWriter:
                 fill_value=_fill(dtype),
                 compressors=compressors(dtype),
             )
-        group.require_group("state")
+        state = group.require_group("state")
+        for key in ("failure", "failure_code"):  # present from the start, as in any rerun
+            dtype, fill = _STATE[key]
+            create_array(state, key, shape=(n,), dtype=dtype, chunks=(1,), fill_value=fill,
+                         compressors=None if dtype is str else compressors(dtype))  # fmt: skip
         write_attrs("prior", group, full, where)
         if staged:
             return PriorWriter(self, group, staged=staging)
