@@ -41,7 +41,10 @@ from priorbake.models.base import Batch, BatchResult, PriorModel
 from priorbake.scene.images import LoadedImage, load_image
 from priorbake.scene.types import Scene, View
 
-__all__ = ["BakeSummary", "bake", "prior_attrs", "scale_scene"]
+__all__ = ["MIN_MAP_SIDE", "BakeSummary", "bake", "prior_attrs", "scale_scene"]
+
+#: The shortest side, in pixels, that a --scale may leave a view's maps.
+MIN_MAP_SIDE = 16
 
 #: How much lower (a nice increment, Linux) the decode and writer threads run than
 #: the model's: on a CPU they share the cores with onnxruntime's threads, and the
@@ -83,6 +86,14 @@ def scale_scene(scene: Scene, scale: float) -> Scene:
         raise InputError(f"--scale must be in (0, 1], got {scale}")
     if scale == 1.0:
         return scene
+    smallest = min(scene.views, key=lambda v: min(v.size))
+    side = min(smallest.size) * scale
+    if round(side) < MIN_MAP_SIDE:
+        raise InputError(
+            f"--scale {scale} makes the maps of {smallest.name} {max(1, round(smallest.size[0] * scale))}x"
+            f"{max(1, round(smallest.size[1] * scale))} pixels, smaller than the {MIN_MAP_SIDE} "
+            f"pixels a side a prior needs; pass --scale {MIN_MAP_SIDE / min(smallest.size):.3g} or more"
+        )
     views = []
     for v in scene.views:
         size = (max(1, round(v.size[0] * scale)), max(1, round(v.size[1] * scale)))
@@ -386,23 +397,28 @@ def bake(
         # and most bakes start with it (a resumed one drops it unused).
         early = pool.submit(_decode, original, scene, model, batches[0]) if batches else None
         digests = pool.submit(image_digests, original)
-        return _bake(
-            original,
-            scene,
-            model,
-            batches,
-            cache_path,
-            summary,
-            pool,
-            early,
-            digests,
-            force=force,
-            scale=scale,
-            prefetch=prefetch,
-            progress=progress,
-            on_start=on_start,
-            started=started,
-        )
+        try:
+            return _bake(
+                original,
+                scene,
+                model,
+                batches,
+                cache_path,
+                summary,
+                pool,
+                early,
+                digests,
+                force=force,
+                scale=scale,
+                prefetch=prefetch,
+                progress=progress,
+                on_start=on_start,
+                started=started,
+            )
+        except OSError as exc:
+            if exc.filename is None:  # zarr's writes name no file: the store is the one
+                raise OSError(exc.errno, exc.strerror, str(cache_path)) from exc
+            raise
 
 
 def _bake(

@@ -245,6 +245,10 @@ class CacheWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            # Nothing staged survives a run that stopped (a rerun stages again).
+            with contextlib.suppress(OSError):
+                _remove(self.path / STAGING)
         self.lock.release()
 
     def _scene_attrs(self) -> dict:
@@ -469,7 +473,11 @@ class CacheWriter:
                 fill_value=_fill(dtype),
                 compressors=compressors(dtype),
             )
-        group.require_group("state")
+        state = group.require_group("state")
+        for key in ("failure", "failure_code"):  # present from the start, as in any rerun
+            dtype, fill = _STATE[key]
+            create_array(state, key, shape=(n,), dtype=dtype, chunks=(1,), fill_value=fill,
+                         compressors=None if dtype is str else compressors(dtype))  # fmt: skip
         write_attrs("prior", group, full, where)
         if staged:
             return PriorWriter(self, group, staged=staging)
