@@ -48,9 +48,12 @@ MIN_MAP_SIDE = 16
 
 #: How much lower (a nice increment, Linux) the decode and writer threads run than
 #: the model's: on a CPU they share the cores with onnxruntime's threads, and the
-#: model, which everything waits on, should not wait for them
-#: (bench/bench_bake.py measures both). PRIORBAKE_HELPER_NICE=0 turns it off.
-HELPER_NICE = int(os.environ.get("PRIORBAKE_HELPER_NICE", "19"))
+#: model, which everything waits on, should not wait for them. bench/bench_bake.py
+#: compares values: +19 kept the model's own time closest to its time alone, but on
+#: a machine busy with other work +19 threads starve (a 5-view bake once took 8x
+#: longer), so the default is +10 (about 1/9 of a contended core's share).
+#: PRIORBAKE_HELPER_NICE sets it; 0 turns it off.
+HELPER_NICE = int(os.environ.get("PRIORBAKE_HELPER_NICE", "10"))
 
 _NOTE_UNALIGNED = (
     "not aligned to scene units (no sparse points{sim}): depth and alignment are NaN, "

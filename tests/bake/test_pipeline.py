@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import sys
+import threading
+
 import numpy as np
 import onnx
 import pytest
@@ -230,3 +234,34 @@ def test_scale_stores_smaller_maps_with_scaled_K(colmap_scene):
     )
     rel = np.abs(view.depth[ok] - full[ok]) / full[ok]
     assert np.median(rel) < 5e-3
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread priorities are Linux-only")
+def test_decode_and_writer_threads_run_below_the_model(colmap_scene, monkeypatch):
+    import priorbake.bake.pipeline as pipeline
+
+    _, weights, tmp = colmap_scene
+    seen: dict[str, int] = {}
+    inner = pipeline._load
+
+    def recording_load(view, size):
+        seen[threading.current_thread().name] = os.getpriority(
+            os.PRIO_PROCESS, threading.get_native_id()
+        )
+        return inner(view, size)
+
+    monkeypatch.setattr(pipeline, "_load", recording_load)
+    original_write = pipeline._Writer._write
+
+    def recording_write(self, *args):
+        seen["writer"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        return original_write(self, *args)
+
+    monkeypatch.setattr(pipeline._Writer, "_write", recording_write)
+    main = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    scene = load_scene("dtu/scan1", tmp / "data")
+    summary = bake(scene, load_model("depth-anything-v2", weights=weights), tmp / "c.zarr")
+    assert summary.written == len(scene.views)
+    expected = min(19, main + pipeline.HELPER_NICE)
+    assert seen and all(value == expected for value in seen.values()), (seen, main)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main
