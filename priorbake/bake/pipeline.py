@@ -24,10 +24,11 @@ import numpy as np
 
 from priorbake.bake.align import (
     ViewFailed,
+    acceptance_attrs,
+    align_pass,
+    align_view,
     check_prediction,
     finish_view,
-    pass_similarity,
-    scene_depth,
 )
 from priorbake.cache.writer import CacheWriter, PriorWriter
 from priorbake.errors import InputError
@@ -40,9 +41,11 @@ from priorbake.scene.types import Scene, View
 __all__ = ["BakeSummary", "bake", "prior_attrs", "scale_scene"]
 
 _NOTE_UNALIGNED = (
-    "not aligned to scene units (no sparse points{sim}): depth and alignment are NaN, "
+    "not aligned to scene units ({why}): depth and alignment are NaN, "
     "the model's output is kept in depth_model"
 )
+#: Methods that are a fit to the sparse points (per view or per pass).
+_SPARSE_METHODS = ("sparse", "sparse_weighted", "pass", "pass_weighted")
 
 
 @dataclass
@@ -59,6 +62,8 @@ class BakeSummary:
     seconds: float = 0.0
     seconds_in_model: float = 0.0
     methods: dict[str, int] = field(default_factory=dict)
+    #: why each view written by this run is not aligned (None: it is)
+    unaligned: dict[str, str | None] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     status: str = "partial"
 
@@ -210,9 +215,14 @@ class _Writer(threading.Thread):
         write: list[int],
     ) -> None:
         result = self.model.finish(self.scene, batch, result)
-        similarity = None
-        if result.cam_from_world:
-            similarity = pass_similarity(result.cam_from_world, self.scene.views)
+        offered = align_pass(
+            self.scene.views,
+            batch,
+            result,
+            self.model.depth_kind,
+            masks,
+            getattr(self.model, "alignment", "view"),
+        )
         for i in write:
             view = self.scene.views[i]
             pred = result.predictions.get(i)
@@ -220,7 +230,7 @@ class _Writer(threading.Thread):
                 if pred is None:
                     raise ViewFailed("the model returned no prediction for this view")
                 check_prediction(pred, view.size, self.model.allows_nan)
-                out = finish_view(view, pred, self.model.depth_kind, masks.get(i), similarity)
+                out = finish_view(view, pred, self.model.depth_kind, masks.get(i), offered)
             except ViewFailed as exc:
                 self.prior.mark_failed(i, str(exc))
                 self.summary.failed[view.name] = str(exc)
@@ -232,23 +242,22 @@ class _Writer(threading.Thread):
                 confidence=out.confidence,
                 confidence_raw=out.confidence_raw,
                 normal=out.normal,
-                alignment=out.alignment,
+                alignment=out.alignment.as_array(),
+                alignment_method=out.alignment.code,
             )
             self.summary.methods[out.method] = self.summary.methods.get(out.method, 0) + 1
-            if out.method == "none" and isinstance(similarity, str):
-                note = f"no per-pass similarity to fall back on: {similarity}"
-                if note not in self.summary.notes:
-                    self.summary.notes.append(note)
-            if self.seams is not None and out.method != "none":
+            if self.model.depth_kind not in ("scene", "none"):
+                self.summary.unaligned[view.name] = out.alignment.reason
+            if self.seams is not None and out.alignment.aligned:
                 self.seams.own(i, out.depth)
             self.normal_sources["model" if pred.normal is not None else "depth"] += 1
             self.summary.written += 1
             if self.progress is not None:
                 self.progress(1)
         if self.seams is not None:
-            self._check_context(batch, result, masks, similarity)
+            self._check_context(batch, result, masks, offered)
 
-    def _check_context(self, batch, result, masks, similarity) -> None:
+    def _check_context(self, batch, result, masks, offered) -> None:
         for j in batch.run:
             pred = result.predictions.get(j)
             if j in batch.write or pred is None or pred.depth_model is None:
@@ -256,14 +265,14 @@ class _Writer(threading.Thread):
             conf = None
             if pred.confidence_raw is not None:
                 conf = normalize_confidence(pred.confidence_raw.astype(np.float32), masks.get(j))
-            depth, _, method = scene_depth(
+            depth, alignment = align_view(
                 self.scene.views[j],
                 pred.depth_model.astype(np.float32),
                 self.model.depth_kind,
                 conf,
-                similarity,
+                offered,
             )
-            if method != "none":
+            if alignment.aligned:
                 self.seams.context(j, depth)
 
 
@@ -428,28 +437,39 @@ def _finish_attrs(
         methods[key] = methods.get(key, 0) + count
     depth = dict(attrs["depth"])
     if model.depth_kind not in ("scene", "none"):
-        aligned = [m for m in methods if m in ("sparse", "sim3") and methods[m]]
+        aligned = {
+            "sparse" if m in _SPARSE_METHODS else m
+            for m in methods
+            if m in (*_SPARSE_METHODS, "sim3") and methods[m]
+        }
         unaligned = methods.get("none", 0)
         if aligned and not unaligned:
-            depth["aligned"] = aligned[0] if len(aligned) == 1 else "partial"
+            depth["aligned"] = aligned.pop() if len(aligned) == 1 else "partial"
             depth["units"] = "scene"
         elif aligned:
             depth["aligned"], depth["units"] = "partial", "scene"
         else:
             depth["aligned"], depth["units"] = "none", "model"
+        reasons = dict(attrs["depth"].get("alignment", {}).get("unaligned", {}))
+        reasons.update(summary.unaligned)
+        reasons = {name: why for name, why in reasons.items() if why}
         if unaligned:
-            sim = (
-                ", no predicted cameras"
-                if model.depth_kind != "relative"
-                else ", no usable similarity"
+            distinct = set(reasons.values())
+            why = (
+                distinct.pop()
+                if len(distinct) == 1
+                else "the reason per view is in depth.alignment.unaligned"
             )
-            depth["note"] = f"{unaligned} views " + _NOTE_UNALIGNED.format(sim=sim)
+            depth["note"] = f"{unaligned} views " + _NOTE_UNALIGNED.format(why=why)
         else:
             depth.pop("note", None)
         depth["alignment"] = {
             "views": methods,
             "space": "inverse_depth" if model.depth_kind == "disparity" else "depth",
             "rmse_units": "scene",
+            "mode": getattr(model, "alignment", "view"),
+            "acceptance": acceptance_attrs(),
+            "unaligned": reasons,
         }
     update = {}
     if writer.seams is not None:

@@ -43,6 +43,7 @@ PRIOR_ARRAYS = (
     "confidence_raw",
     "normal",
     "alignment",
+    "alignment_method",
     "done",
 )
 ARRAY_DTYPES = {
@@ -52,6 +53,8 @@ ARRAY_DTYPES = {
     "confidence_raw": "float32",
     "normal": "float16",
     "alignment": "float64",
+    # a code per view, table in attrs depth.alignment.acceptance.codes (bake.align.METHOD_CODES)
+    "alignment_method": "uint8",
     "done": "bool",
 }
 

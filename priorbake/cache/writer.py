@@ -39,7 +39,9 @@ def _now() -> str:
 
 
 def _fill(dtype: str):
-    return False if dtype == "bool" else np.nan
+    if dtype == "bool":
+        return False
+    return 0 if dtype.startswith("uint") else np.nan
 
 
 class CacheWriter:
@@ -232,7 +234,7 @@ class CacheWriter:
         width, height = int(sizes[:, 0].max()), int(sizes[:, 1].max())
         arrays = ["normal", "alignment", "done"]
         if has_depth:
-            arrays = ["depth", "depth_model", *arrays]
+            arrays = ["depth", "depth_model", "alignment_method", *arrays]
         if has_confidence:
             arrays += ["confidence", "confidence_raw"]
         arrays = sorted(arrays)
@@ -253,7 +255,7 @@ class CacheWriter:
                 shape, chunks = (n, height, width, 3), (1, height, width, 3)
             elif array == "alignment":
                 shape, chunks = (n, 3), (1, 3)
-            elif array == "done":
+            elif array in ("done", "alignment_method"):
                 shape, chunks = (n,), (1,)
             else:
                 shape, chunks = (n, height, width), (1, height, width)
@@ -313,12 +315,15 @@ class PriorWriter:
         confidence_raw: np.ndarray | None = None,
         normal: np.ndarray | None = None,
         alignment: tuple[float, float, float] | np.ndarray | None = None,
+        alignment_method: int | None = None,
         mark_done: bool = True,
     ) -> None:
         """Write one view's maps at its own size (h, w); they are NaN-padded to (H, W).
 
         Maps: depth, depth_model, confidence, confidence_raw (h, w); normal (h, w, 3);
-        alignment (3,) = scale, shift, rmse. A map that is None is left as it is.
+        alignment (3,) = scale, shift, rmse; alignment_method a uint8 code
+        (bake.align.METHOD_CODES; ignored by groups written before it existed).
+        A map that is None is left as it is.
         """
         width, height = (int(s) for s in self.sizes[index])
         maps = {
@@ -353,6 +358,8 @@ class PriorWriter:
             self._chunks["alignment"].write(
                 index, np.asarray(alignment, dtype=np.float64).reshape(1, 3)[0]
             )
+        if alignment_method is not None and "alignment_method" in self.arrays:
+            self._chunks["alignment_method"].write(index, np.asarray(alignment_method, np.uint8))
         if mark_done:
             self._chunks["done"].write(index, np.ones((), dtype=bool))
 

@@ -69,6 +69,11 @@ from priorbake.errors import InputError, RunFailed
     type=click.IntRange(min=0),
     help="VGGT: extra neighbouring views per window, run but not written.",
 )
+@click.option(
+    "--alignment",
+    type=click.Choice(["pass", "view"]),
+    help="VGGT: one depth scale per forward pass (pass, the default) or an affine fit per view.",
+)
 @click.option("--num-planes", type=click.IntRange(min=2), help="planesweep: depth planes.")
 @click.option(
     "--neighbours", type=click.IntRange(min=1), help="planesweep: neighbour views per view."
@@ -112,6 +117,7 @@ def run(
     prior_name,
     max_frames,
     context,
+    alignment,
     num_planes,
     neighbours,
     resolution,
@@ -131,6 +137,7 @@ def run(
         options = {
             "max_frames": max_frames,
             "context": context,
+            "alignment": alignment,
             "num_planes": num_planes,
             "neighbours": neighbours,
             "resolution": resolution,
@@ -198,6 +205,7 @@ def _check_options(model_name: str, spec, options: dict) -> None:
     owners = {
         "max_frames": "vggt",
         "context": "vggt",
+        "alignment": "vggt",
         "num_planes": "planesweep",
         "neighbours": "planesweep",
         "resolution": "planesweep",

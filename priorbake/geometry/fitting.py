@@ -11,7 +11,7 @@ import numpy as np
 from priorbake.checks import require_shape
 from priorbake.errors import InputError
 
-__all__ = ["fit_scale_shift", "robust_fit_scale_shift", "umeyama_sim3"]
+__all__ = ["fit_scale_shift", "robust_fit_scale", "robust_fit_scale_shift", "umeyama_sim3"]
 
 
 def _paired(x, y, weights=None):
@@ -65,10 +65,45 @@ def fit_scale_shift(
     return _lstsq_line(x[ok], y[ok], None if w is None else w[ok])
 
 
+def _weighted_median(values: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+    """Median along the last axis; with (P,) ``weights`` the weighted median."""
+    if weights is None:
+        return np.median(values, axis=-1)
+    order = np.argsort(values, axis=-1)
+    cumulative = np.cumsum(weights[order], axis=-1)
+    half = 0.5 * cumulative[..., -1:]
+    k = np.minimum((cumulative < half).sum(axis=-1), values.shape[-1] - 1)
+    return np.take_along_axis(values, np.take_along_axis(order, k[..., None], -1), -1)[..., 0]
+
+
+def _weighted_lstsq_scale(x: np.ndarray, y: np.ndarray, w: np.ndarray | None) -> float:
+    w = np.ones_like(x) if w is None else w
+    denom = float((w * x * x).sum())
+    if not denom > 1e-300:
+        raise InputError("scale fit: x is 0 at every point; need a point with x != 0")
+    return float((w * x * y).sum() / denom)
+
+
+def _inlier_threshold(signed: np.ndarray, w: np.ndarray | None, span: float) -> float:
+    """3 x 1.4826 x the (weighted) MAD of the residuals: 3 sigma for Gaussian noise."""
+    centre = _weighted_median(signed, w)
+    mad = float(_weighted_median(np.abs(signed - centre), w))
+    return max(3.0 * 1.4826 * mad, 1e-9 * span)
+
+
+def _weighted_rmse(r: np.ndarray, w: np.ndarray | None) -> float:
+    if r.size == 0:
+        return float("nan")
+    if w is None:
+        return float(np.sqrt(np.mean(r**2)))
+    return float(np.sqrt((w * r**2).sum() / w.sum()))
+
+
 def robust_fit_scale_shift(
     x: np.ndarray,
     y: np.ndarray,
     *,
+    weights: np.ndarray | None = None,
     threshold: float | None = None,
     iterations: int = 200,
     seed: int = 0,
@@ -80,38 +115,45 @@ def robust_fit_scale_shift(
     squares, which tolerates up to half outliers); with a ``threshold`` they
     are scored by inlier count instead. Without a threshold, the inlier
     threshold is 3 x 1.4826 x MAD of the best candidate's residuals. The result
-    is the least-squares line over the inliers, refined twice.
+    is the least-squares line over the inliers, refined twice. With
+    ``weights`` the pairs are drawn in proportion to them, and the medians and
+    least squares are weighted (points of weight <= 0 are left out).
 
     Args:
         x: (P,) float.
         y: (P,) float.
+        weights: (P,) float >= 0 or None.
         threshold: inlier residual bound in units of y, or None.
         iterations: random pairs tried.
         seed: seed of the pair sampler.
     Returns:
-        (scale, shift, rmse over inliers, inliers (P,) bool).
+        (scale, shift, (weighted) rmse over inliers, inliers (P,) bool).
     Raises:
         InputError: fewer than 2 finite points, or x constant.
     """
-    x, y, _, ok = _paired(x, y)
+    x, y, w, ok = _paired(x, y, weights)
     n_ok = int(ok.sum())
     if n_ok < 2:
         raise InputError(f"scale/shift fit: need at least 2 finite points, got {n_ok}")
     idx = np.flatnonzero(ok)
     xs, ys = x[idx], y[idx]
+    ws = None if w is None else w[idx]
     rng = np.random.default_rng(seed)
     # Score candidates on a bounded subset: medians over millions of pixels per try are wasteful.
     score_idx = (
         rng.choice(n_ok, size=min(n_ok, 4000), replace=False) if n_ok > 4000 else np.arange(n_ok)
     )
     sx, sy = xs[score_idx], ys[score_idx]
+    sw = None if ws is None else ws[score_idx]
     best, best_score = None, np.inf
-    pairs = rng.integers(0, n_ok, size=(max(int(iterations), 1), 2))
+    p = None if ws is None else ws / ws.sum()
+    size = (max(int(iterations), 1), 2)
+    pairs = rng.integers(0, n_ok, size=size) if p is None else rng.choice(n_ok, size=size, p=p)
     dx = xs[pairs[:, 1]] - xs[pairs[:, 0]]
     usable = (pairs[:, 0] != pairs[:, 1]) & (dx != 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         slopes = (ys[pairs[:, 1]] - ys[pairs[:, 0]]) / dx
-    shifts = ys[pairs[:, 0]] - slopes * xs[pairs[:, 0]]
+        shifts = ys[pairs[:, 0]] - slopes * xs[pairs[:, 0]]
     # Candidates are scored in blocks: one (block, P) residual matrix at a time.
     for start in range(0, len(pairs), 64):
         sl = slice(start, start + 64)
@@ -121,34 +163,91 @@ def robust_fit_scale_shift(
         s_blk, t_blk = slopes[sl][ok_block], shifts[sl][ok_block]
         r = np.abs(sy[None, :] - (s_blk[:, None] * sx[None, :] + t_blk[:, None]))
         if threshold is None:
-            scores = np.median(r, axis=1)
+            scores = _weighted_median(r, sw)
         else:
-            scores = -(r <= threshold).sum(axis=1).astype(np.float64) + r.mean(axis=1) * 1e-12
+            inside = r <= threshold
+            count = inside.sum(axis=1) if sw is None else (inside * sw).sum(axis=1)
+            scores = -count.astype(np.float64) + r.mean(axis=1) * 1e-12
         k = int(np.argmin(scores))
         if scores[k] < best_score:
             best, best_score = (float(s_blk[k]), float(t_blk[k])), float(scores[k])
     if best is None:
-        best = _lstsq_line(xs, ys, None)
+        best = _lstsq_line(xs, ys, ws)
     s, t = best
     y_span = float(np.ptp(ys)) or 1.0
     for _ in range(3):
         signed = ys - (s * xs + t)
-        r = np.abs(signed)
-        if threshold is None:
-            mad = float(np.median(np.abs(signed - np.median(signed))))
-            thr = max(3.0 * 1.4826 * mad, 1e-9 * y_span)
-        else:
-            thr = float(threshold)
-        inl = r <= thr
+        thr = _inlier_threshold(signed, ws, y_span) if threshold is None else float(threshold)
+        inl = np.abs(signed) <= thr
         if inl.sum() < 2 or np.ptp(xs[inl]) == 0:
             break
-        s, t = _lstsq_line(xs[inl], ys[inl], None)
+        s, t = _lstsq_line(xs[inl], ys[inl], None if ws is None else ws[inl])
     r = ys - (s * xs + t)
     inl = np.abs(r) <= thr
     inliers = np.zeros(x.shape[0], dtype=bool)
     inliers[idx[inl]] = True
-    rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
+    rmse = _weighted_rmse(r[inl], None if ws is None else ws[inl])
     return float(s), float(t), rmse, inliers
+
+
+def robust_fit_scale(
+    x: np.ndarray,
+    y: np.ndarray,
+    *,
+    weights: np.ndarray | None = None,
+    iterations: int = 200,
+    seed: int = 0,
+) -> tuple[float, float, np.ndarray]:
+    """Outlier-robust ``y ~ scale * x`` (a scale, no shift).
+
+    The candidates are the ratios ``y / x`` of random points (drawn in
+    proportion to ``weights``), scored by the (weighted) median absolute
+    residual; the result is the (weighted) least-squares scale over the
+    inliers (3 x 1.4826 x MAD), refined twice.
+
+    Args:
+        x: (P,) float.
+        y: (P,) float.
+        weights: (P,) float >= 0 or None.
+        iterations: candidate points tried.
+        seed: seed of the sampler.
+    Returns:
+        (scale, (weighted) rmse over inliers, inliers (P,) bool).
+    Raises:
+        InputError: no finite point with x != 0.
+    """
+    x, y, w, ok = _paired(x, y, weights)
+    ok &= x != 0
+    n_ok = int(ok.sum())
+    if n_ok < 1:
+        raise InputError("scale fit: need at least 1 finite point with x != 0, got 0")
+    idx = np.flatnonzero(ok)
+    xs, ys = x[idx], y[idx]
+    ws = None if w is None else w[idx]
+    rng = np.random.default_rng(seed)
+    p = None if ws is None else ws / ws.sum()
+    picks = rng.choice(n_ok, size=min(max(int(iterations), 1), n_ok), replace=False, p=p)
+    candidates = ys[picks] / xs[picks]
+    scores = np.concatenate(
+        [
+            _weighted_median(np.abs(ys[None, :] - c[:, None] * xs[None, :]), ws)
+            for c in np.array_split(candidates, max(1, len(candidates) // 64))
+        ]
+    )
+    s = float(candidates[int(np.argmin(scores))])
+    y_span = float(np.ptp(ys)) or 1.0
+    for _ in range(3):
+        signed = ys - s * xs
+        thr = _inlier_threshold(signed, ws, y_span)
+        inl = np.abs(signed) <= thr
+        if not inl.any():
+            break
+        s = _weighted_lstsq_scale(xs[inl], ys[inl], None if ws is None else ws[inl])
+    r = ys - s * xs
+    inl = np.abs(r) <= thr
+    inliers = np.zeros(x.shape[0], dtype=bool)
+    inliers[idx[inl]] = True
+    return s, _weighted_rmse(r[inl], None if ws is None else ws[inl]), inliers
 
 
 def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

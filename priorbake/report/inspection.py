@@ -104,9 +104,12 @@ def validate_prior(cache: Cache, prior: Prior) -> list[str]:
     width, height = int(cache.sizes[:, 0].max()), int(cache.sizes[:, 1].max())
     for name in prior.arrays:
         shape = tuple(prior.group[name].shape)
-        expected = {"normal": (n, height, width, 3), "alignment": (n, 3), "done": (n,)}.get(
-            name, (n, height, width)
-        )
+        expected = {
+            "normal": (n, height, width, 3),
+            "alignment": (n, 3),
+            "alignment_method": (n,),
+            "done": (n,),
+        }.get(name, (n, height, width))
         if shape != expected:
             problems.append(f"{prior.name}/{name}: shape {shape}, expected {expected}")
     done = prior.done

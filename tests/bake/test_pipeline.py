@@ -194,7 +194,7 @@ def test_without_sparse_points_depth_stays_in_model_units(tmp_path):
     depth = prior.attrs["depth"]
     assert depth["units"] == "model" and depth["aligned"] == "none"
     assert depth["note"] == (
-        "3 views not aligned to scene units (no sparse points, no predicted cameras): depth and "
+        "3 views not aligned to scene units (no sparse points): depth and "
         "alignment are NaN, the model's output is kept in depth_model"
     )
     view = prior[0]

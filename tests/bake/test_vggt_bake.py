@@ -110,14 +110,15 @@ def check_depth(prior, info: SceneInfo) -> None:
 # --------------------------------------------------------------------------- alignment
 
 
-def test_sparse_alignment_recovers_scene_depth(tmp_path):
+def test_per_view_affine_alignment_recovers_scene_depth(tmp_path):
     info = write_colmap_scene(
         tmp_path / "scenes" / "sparse", n_views=5, image_mode="inverse_depth", n_points=300
     )
     scene = load_scene(info.root)
     assert scene.has_sparse
     a, b = 0.37, 0.8  # VGGT units: depth_model = a * z + b
-    model = VGGTModel.load(inverse_depth_model(tmp_path / "m.onnx", info, scale=a, offset=b), "cpu")
+    weights = inverse_depth_model(tmp_path / "m.onnx", info, scale=a, offset=b)
+    model = VGGTModel.load(weights, "cpu", alignment="view")
     summary = bake(scene, model, tmp_path / "cache.zarr")
     assert summary.failed == {} and summary.methods == {"sparse": 5}
     prior = priorbake.open_cache(tmp_path / "cache.zarr").prior("vggt")
@@ -170,7 +171,13 @@ def test_degenerate_cameras_keep_vggt_units(tmp_path, layout):
     )
     summary = bake(scene, model, tmp_path / "cache.zarr")
     assert summary.failed == {} and summary.methods == {"none": n}
-    assert any("no per-pass similarity" in note for note in summary.notes)
+    for why in summary.unaligned.values():
+        assert (
+            why.startswith("no sparse points; ")
+            and "no similarity of the predicted cameras: " in why
+        )
+        expected = "2 cameras in the pass" if layout == "two_views" else "collinear"
+        assert expected in why
     prior = priorbake.open_cache(tmp_path / "cache.zarr").prior("vggt")
     for i, name in enumerate(info.names):
         view = prior[name]
@@ -181,6 +188,56 @@ def test_degenerate_cameras_keep_vggt_units(tmp_path, layout):
     depth_attrs = prior.attrs["depth"]
     assert depth_attrs["aligned"] == "none" and depth_attrs["units"] == "model"
     assert "not aligned" in depth_attrs["note"]
+
+
+@pytest.mark.parametrize("outliers", [0.0, 0.2])
+def test_one_scale_per_pass_is_recovered_and_shared(tmp_path, outliers):
+    """VGGT depth off by a known factor: each pass's scale recovers it (also with
+    20 % outlier observations) and every view of a pass has the same one."""
+    info = write_colmap_scene(
+        tmp_path / "scenes" / "pass",
+        n_views=6,
+        image_mode="inverse_depth",
+        n_points=300,
+        outlier_fraction=outliers,
+    )
+    scene = load_scene(info.root)
+    a = 0.37  # VGGT units: depth_model = a * z
+    model = VGGTModel.load(
+        inverse_depth_model(tmp_path / "m.onnx", info, scale=a), "cpu", max_frames=3
+    )
+    batches = model.plan(scene)
+    assert len(batches) == 2
+    summary = bake(scene, model, tmp_path / "cache.zarr")
+    assert summary.failed == {} and summary.methods == {"pass": 6}
+    prior = priorbake.open_cache(tmp_path / "cache.zarr").prior("vggt")
+    check_depth(prior, info)
+    codes = np.asarray(prior.group["alignment_method"][...])
+    assert codes.tolist() == [3] * 6
+    assert prior.attrs["depth"]["alignment"]["acceptance"]["codes"]["3"] == "pass"
+    for batch in batches:
+        scales = {tuple(prior[i].alignment) for i in batch.write}
+        assert len(scales) == 1
+        scale, shift, _ = scales.pop()
+        assert scale == pytest.approx(1 / a, rel=REL) and shift == 0.0
+    assert prior.attrs["depth"]["aligned"] == "sparse"
+
+
+def test_pass_scale_falls_back_to_confidence_weights(tmp_path):
+    """Every point under the paper's 0.5: the pass is fitted over all its points
+    weighted by confidence, recorded as such, instead of "no sparse points"."""
+    info = write_colmap_scene(
+        tmp_path / "scenes" / "weak", n_views=4, image_mode="inverse_depth", n_points=200
+    )
+    scene = load_scene(info.root)
+    # confidence = the blue channel: normalised, the points sit mostly below 0.5
+    weights = inverse_depth_model(tmp_path / "m.onnx", info, scale=2.0)
+    model = VGGTModel.load(weights, "cpu")
+    summary = bake(scene, model, tmp_path / "cache.zarr")
+    prior = priorbake.open_cache(tmp_path / "cache.zarr").prior("vggt")
+    methods = set(summary.methods)
+    assert methods <= {"pass", "pass_weighted"} and summary.failed == {}
+    check_depth(prior, info)
 
 
 # --------------------------------------------------------------------------- windows

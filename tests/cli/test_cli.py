@@ -335,7 +335,11 @@ def test_user_spec_model_runs_under_its_own_name(project):
     assert prior.attrs["depth"]["kind"] == "metric" and prior.attrs["options"]["spec"].endswith(
         "my.toml"
     )
-    assert prior.attrs["depth"]["aligned"] == "sparse"
+    # the stand-in's depth is a colour channel, unrelated to the scene's depth:
+    # every view is rejected, with the fit's numbers
+    unaligned = prior.attrs["depth"]["alignment"]["unaligned"]
+    assert prior.attrs["depth"]["aligned"] == "none" and len(unaligned) == len(prior)
+    assert all(why.startswith("fit rejected: ") for why in unaligned.values())
     (root / "bad.toml").write_text(USER_SPEC.replace('kind = "metric_depth"', 'kind = "height"'))
     bad = run("run", "--model", "my-metric", "--spec", "bad.toml", "--scene", "dtu/scan1")
     assert bad.exit_code == 2

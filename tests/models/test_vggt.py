@@ -467,7 +467,7 @@ def test_attrs_record_provenance(models):
         and attrs["weights"]["bytes"] == models["fp32"].stat().st_size + data.stat().st_size
     )
     assert attrs["preprocess"]["mode"] == "pad" and attrs["preprocess"]["size"] == 518
-    assert attrs["options"] == {"max_frames": 8, "context": 2}
+    assert attrs["options"] == {"max_frames": 8, "context": 2, "alignment": "pass"}
     assert attrs["outputs"] == {
         "depth": "depth",
         "depth_conf": "depth_conf",

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from priorbake.bake.align import ALIGNMENT_MODES
 from priorbake.errors import InputError, ShapeError
 from priorbake.models.base import Batch, BatchResult, PriorModel, ViewPrediction
 from priorbake.models.onnx import OnnxModel, TensorSpec, check_contract, open_session, weights_info
@@ -232,7 +233,15 @@ class VGGTModel(PriorModel):
         max_frames: int,
         context: int,
         static_frames: int | None,
+        alignment: str = "pass",
     ):
+        if alignment not in ALIGNMENT_MODES:
+            raise InputError(
+                f"--alignment: expected one of {', '.join(ALIGNMENT_MODES)}, got {alignment!r}"
+            )
+        #: ``pass``: one scale per forward pass (the pass's depths agree up to
+        #: one scale); ``view``: an affine fit per view (see bake.align).
+        self.alignment = alignment
         self.session = session
         self.roles = dict(roles)
         self.preprocess = preprocess
@@ -253,6 +262,7 @@ class VGGTModel(PriorModel):
         context: int = 0,
         preprocess: str | None = None,
         threads: int | None = None,
+        alignment: str = "pass",
     ) -> VGGTModel:
         """Open an export and check it against the VGGT contract.
 
@@ -263,6 +273,7 @@ class VGGTModel(PriorModel):
             context: extra neighbouring frames per pass (``--context``), >= 0.
             preprocess: ``"pad"``, ``"crop"`` or None (from the export's input shape).
             threads: onnxruntime intra-op threads, or None (its default).
+            alignment: ``pass`` (one scale per forward pass) or ``view`` (affine per view).
         """
         if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
             raise InputError(f"--max-frames must be a whole number >= 1, got {max_frames!r}")
@@ -279,6 +290,7 @@ class VGGTModel(PriorModel):
             max_frames=max_frames,
             context=context,
             static_frames=frames,
+            alignment=alignment,
         )
 
     # ---- provenance
@@ -310,7 +322,11 @@ class VGGTModel(PriorModel):
             "weights": weights_info(self.session.path),
             "runtime": self.session.runtime_attrs(),
             "preprocess": pre,
-            "options": {"max_frames": self.max_frames, "context": self.context},
+            "options": {
+                "max_frames": self.max_frames,
+                "context": self.context,
+                "alignment": self.alignment,
+            },
             "outputs": {role: name for role, name in self.roles.items() if role != "images"},
         }
 
