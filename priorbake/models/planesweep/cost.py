@@ -46,6 +46,61 @@ def _normalised(grey: np.ndarray, win: tuple[int, int]) -> np.ndarray:
     return cv2.divide(cv2.subtract(grey, mean), cv2.sqrt(var))
 
 
+class _Warper:
+    """Resamples a source image at the points of a plane, never through cv2.warpPerspective.
+
+    A homography whose denominator changes sign over the image (the plane's
+    horizon crosses the view, as it does for cameras 90 degrees apart) sends
+    warpPerspective to points near infinity; some OpenCV builds crash there,
+    and its incremental coordinates depend on how the rows are split between
+    threads. Here every pixel's source point is computed on its own
+    (numerator / denominator, elementwise), points behind the source camera
+    are moved outside the image, every coordinate is clamped to a band just
+    outside the image, and cv2.remap samples: bounded inputs, and the same
+    bits whatever the thread count.
+
+    Args:
+        size: (w, h) of the reference (output) image.
+        src_size: (w, h) of the source images.
+    """
+
+    #: smallest denominator kept: below it a point is behind (or at the horizon of) the source
+    _EPS = 1e-6
+
+    def __init__(self, size: tuple[int, int], src_size: tuple[int, int]):
+        w, h = size
+        self.xs = np.broadcast_to(np.arange(w, dtype=np.float32)[None, :], (h, w)).copy()
+        self.ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)).copy()
+        self.limit = (float(src_size[0] + 1), float(src_size[1] + 1))
+        self.nx, self.ny, self.nz, self.behind = (np.empty((h, w), np.float32) for _ in range(4))
+
+    def homography(self, g: np.ndarray, H: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``out[y, x] = g(H (x, y, 1))`` bilinear, 0 outside ``g`` (H maps output to source pixels)."""
+        xs, ys = self.xs, self.ys
+        cv2.addWeighted(xs, float(H[0, 0]), ys, float(H[0, 1]), float(H[0, 2]), dst=self.nx)
+        cv2.addWeighted(xs, float(H[1, 0]), ys, float(H[1, 1]), float(H[1, 2]), dst=self.ny)
+        cv2.addWeighted(xs, float(H[2, 0]), ys, float(H[2, 1]), float(H[2, 2]), dst=self.nz)
+        return self.points(g, self.nx, self.ny, self.nz, out)
+
+    def points(
+        self, g: np.ndarray, nx: np.ndarray, ny: np.ndarray, nz: np.ndarray, out: np.ndarray
+    ) -> np.ndarray:
+        """``out = g(nx / nz, ny / nz)`` bilinear, 0 outside ``g`` or where nz <= eps.
+
+        ``nx``, ``ny`` and ``nz`` are overwritten.
+        """
+        # 1e4 where the point is behind the source camera, else 0
+        cv2.threshold(nz, self._EPS, 1e4, cv2.THRESH_BINARY_INV, dst=self.behind)
+        cv2.max(nz, self._EPS, dst=nz)
+        cv2.divide(nx, nz, dst=nx)
+        cv2.divide(ny, nz, dst=ny)
+        cv2.subtract(nx, self.behind, dst=nx)
+        for coord, limit in ((nx, self.limit[0]), (ny, self.limit[1])):
+            cv2.max(coord, -2.0, dst=coord)
+            cv2.min(coord, limit, dst=coord)
+        return cv2.remap(g, nx, ny, cv2.INTER_LINEAR, dst=out, borderMode=cv2.BORDER_CONSTANT)
+
+
 def neighbour_groups(
     cam_from_world_ref: np.ndarray, centres: np.ndarray, k: int
 ) -> list[list[int]]:
@@ -163,13 +218,11 @@ def _sweep_volume(
     best_value = np.full((h, w), -np.inf, dtype=np.float32)
     better = np.empty((h, w), dtype=np.uint8)
     index = None if small else np.empty((h, w), dtype=np.float32)
-    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    warpers = [_Warper((w, h), (g.shape[1], g.shape[0])) for g, _ in sources]
     for d in range(n_planes):
         plane = volume[d]
-        for (g, Hs), canvas in zip(sources, canvases, strict=True):
-            cv2.warpPerspective(
-                g, Hs[d], (w, h), dst=canvas, flags=flags, borderMode=cv2.BORDER_CONSTANT
-            )
+        for (g, Hs), canvas, warper in zip(sources, canvases, warpers, strict=True):
+            warper.homography(g, Hs[d], canvas)
         pool.plane(canvases, plane)
         # planes come in order, so the strictly better ones keep the first maximum
         cv2.compare(plane, best_value, cv2.CMP_GT, dst=better)
@@ -402,7 +455,8 @@ def _band_winner(
     for _, Hs in sources:
         P, e = _plane_maps(Hs, inv_depths, (w, h))
         bases.append(([cv2.scaleAdd(rho, float(e[i]), P[i]) for i in range(3)], e))
-    nx, ny, nz, recip = (np.empty((h, w), dtype=np.float32) for _ in range(4))
+    nx, ny, nz = (np.empty((h, w), dtype=np.float32) for _ in range(3))
+    warpers = [_Warper((w, h), (g.shape[1], g.shape[0])) for g, _ in sources]
     canvases = [np.empty((h, w), dtype=np.float32) for _ in sources]
     planes = [np.empty((h, w), dtype=np.float32) for _ in range(2)]
     c1, c_lo, c_hi = (np.empty((h, w), dtype=np.float32) for _ in range(3))
@@ -412,16 +466,13 @@ def _band_winner(
     n_band = 2 * band + 1
     for k in range(n_band):
         shift = (k - band) * step
-        for (g, _), ((bx, by, bz), e), canvas in zip(sources, bases, canvases, strict=True):
+        for (g, _), ((bx, by, bz), e), canvas, warper in zip(
+            sources, bases, canvases, warpers, strict=True
+        ):
             cv2.add(bz, float(shift * e[2]), dst=nz)
-            # points behind the source camera map outside it
-            cv2.max(nz, 1e-6, dst=nz)
-            cv2.divide(1.0, nz, dst=recip)
             cv2.add(bx, float(shift * e[0]), dst=nx)
             cv2.add(by, float(shift * e[1]), dst=ny)
-            cv2.multiply(nx, recip, dst=nx)
-            cv2.multiply(ny, recip, dst=ny)
-            cv2.remap(g, nx, ny, cv2.INTER_LINEAR, dst=canvas, borderMode=cv2.BORDER_CONSTANT)
+            warper.points(g, nx, ny, nz, canvas)
         plane, previous = planes[k % 2], planes[(k + 1) % 2]
         pool.plane(canvases, plane)
         # the first maximum over the band and its two neighbours on the cost curve
