@@ -287,8 +287,11 @@ def apply_scale_shift(
 
 
 def _positive(depth: np.ndarray) -> np.ndarray:
-    with np.errstate(invalid="ignore"):
-        return np.where(depth > 0, depth, np.nan).astype(np.float32)
+    """float32 depth, NaN where not positive or too large for float32 (a disparity near 0)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        depth = np.asarray(depth, dtype=np.float64)
+        ok = (depth > 0) & (depth < np.finfo(np.float32).max)
+        return np.where(ok, depth, np.nan).astype(np.float32)
 
 
 def align_to_sparse(

@@ -32,7 +32,8 @@ def orient_normals(normal: np.ndarray, K: np.ndarray) -> np.ndarray:
         facing = np.einsum("hwc,hwc->hw", normal.astype(np.float64), pixel_rays(K, (w, h)))
     else:
         x, y = (a.astype(normal.dtype) for a in axes)
-        facing = normal[..., 0] * x[None, :] + normal[..., 1] * y[:, None] + normal[..., 2]
+        with np.errstate(invalid="ignore", over="ignore"):  # inf normals: NaN, no warning
+            facing = normal[..., 0] * x[None, :] + normal[..., 1] * y[:, None] + normal[..., 2]
     return np.where((facing > 0)[..., None], -normal, normal).astype(normal.dtype, copy=False)
 
 
@@ -59,17 +60,21 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     if h < 3 or w < 3:
         return out
     axes = separable_rays(K, (w, h))
-    if axes is None:
-        rays = pixel_rays(K, (w, h))
-        X, Y = rays[..., 0] * depth, rays[..., 1] * depth
-    else:
-        # float32 maps stay float32: the normal of a float32 depth is no better in float64.
-        dt = np.float64 if depth.dtype == np.float64 else np.float32
-        d = depth.astype(dt, copy=False)
-        X = axes[0].astype(dt)[None, :] * d
-        Y = axes[1].astype(dt)[:, None] * d
+    # Depth that overflowed to inf (a disparity near 0 inverted in float32)
+    # makes 0 * inf on the principal ray and inf - inf in the differences:
+    # those pixels come out NaN, which is what they should be, without a warning.
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        if axes is None:
+            rays = pixel_rays(K, (w, h))
+            X, Y = rays[..., 0] * depth, rays[..., 1] * depth
+        else:
+            # float32 maps stay float32: the normal of a float32 depth is no better in float64.
+            dt = np.float64 if depth.dtype == np.float64 else np.float32
+            d = depth.astype(dt, copy=False)
+            X = axes[0].astype(dt)[None, :] * d
+            Y = axes[1].astype(dt)[:, None] * d
     Z = depth
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         ax, ay, az = (c[1:-1, 2:] - c[1:-1, :-2] for c in (X, Y, Z))
         bx, by, bz = (c[2:, 1:-1] - c[:-2, 1:-1] for c in (X, Y, Z))
         nx = ay * bz - az * by

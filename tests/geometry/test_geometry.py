@@ -287,3 +287,17 @@ def test_relative_pose_maps_one_camera_frame_to_another():
     in_a = X @ a[:, :3].T + a[:, 3]
     in_b = X @ b[:, :3].T + b[:, 3]
     np.testing.assert_allclose(in_a @ R.T + t, in_b, atol=1e-12)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_normals_of_overflowed_depth_are_nan_without_a_warning():
+    # inf on the principal ray: 0 * inf there, inf - inf in the differences
+    depth = np.full((9, 11), 2.0, np.float32)
+    K = np.array([[10.0, 0.0, 5.5], [0.0, 10.0, 4.5], [0.0, 0.0, 1.0]])
+    depth[4, 5] = np.inf
+    normal = normals_from_depth(depth, K)
+    for r, c in ((4, 5), (3, 5), (5, 5), (4, 4), (4, 6)):  # the pixel and its 4 neighbours
+        assert np.isnan(normal[r, c]).all()
+    assert np.isfinite(normal[1, 1]).all()
+    flipped = orient_normals(np.where(np.isinf(depth)[..., None], np.inf, normal), K)
+    assert np.isinf(flipped[4, 5]).all()
