@@ -24,13 +24,20 @@ from priorbake.errors import InputError
     help="Write a PNG contact sheet: image | depth | normal | confidence.",
 )
 @click.option("--prior", "priors", multiple=True, help="Only these priors (repeatable).")
-@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-def inspect(cache_path, validate, preview, priors, as_json):
+@click.option(
+    "--strict",
+    is_flag=True,
+    help="Validate, and fail (exit 1) on warnings too: few confident pixels, near-constant "
+    "depth, many unaligned views, normals facing away, NaN over much of a view.",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON (strict: no NaN).")
+def inspect(cache_path, validate, preview, priors, as_json, strict):
     """Report what a cache holds."""
     from priorbake.cache.reader import open_cache
-    from priorbake.report.inspection import inspect_cache
+    from priorbake.report.inspection import inspect_cache, strict_json
     from priorbake.report.preview import write_preview
 
+    validate = validate or strict
     with user_errors():
         report = inspect_cache(cache_path, validate=validate)
         if priors:
@@ -43,7 +50,7 @@ def inspect(cache_path, validate, preview, priors, as_json):
         if preview:
             write_preview(open_cache(cache_path), preview, list(report["priors"]))
     if as_json:
-        out.print_json(json.dumps(report))
+        out.print_json(json.dumps(strict_json(report), allow_nan=False))
     else:
         print_report(report)
         if preview:
@@ -51,6 +58,10 @@ def inspect(cache_path, validate, preview, priors, as_json):
     if validate and report["problems"]:
         raise click.ClickException(
             f"{len(report['problems'])} problems in {cache_path} (listed above)"
+        )
+    if strict and report["warnings"]:
+        raise click.ClickException(
+            f"{len(report['warnings'])} warnings in {cache_path} (listed above; --strict)"
         )
 
 
@@ -101,9 +112,23 @@ def print_report(report: dict) -> None:
         if p["confidence"]:
             c = p["confidence"]
             derived = p["confidence_attrs"].get("derived")
+            share = c["confident_share"]
+            with_depth = share["pixels_with_depth"]
             out.print(
-                f"  confidence: mean {c['mean']:.3f}, {100 * c['fraction_above_0.5']:.1f}% above 0.5"
+                f"  confidence: mean {c['mean']:.3f}; confident (C > {c['threshold']}): "
+                f"{100 * share['all_pixels']:.1f}% of all pixels of {c['views_sampled']} views"
+                + (
+                    f", {100 * with_depth:.1f}% of the pixels with depth"
+                    if with_depth is not None
+                    else ""
+                )
                 + (f" (derived: {derived.get('method')})" if derived else "")
+            )
+        if p.get("depth_share"):
+            share = p["depth_share"]
+            out.print(
+                f"  depth: a value at {100 * share['all_pixels']:.1f}% of all pixels "
+                f"of {share['views_sampled']} views"
             )
         a = p["alignment"]
         if d["aligned"] == "native":
@@ -124,5 +149,8 @@ def print_report(report: dict) -> None:
             out.print(f"  [red]failed[/] {escape(view)}: {escape(reason)}")
     for problem in report.get("problems", []):
         out.print(f"[red]problem:[/] {escape(problem)}")
+    for warning in report.get("warnings", []):
+        out.print(f"[yellow]warning:[/] {escape(warning)}")
     if "problems" in report and not report["problems"]:
-        out.print("validate: no problems")
+        warned = len(report["warnings"])
+        out.print("validate: no problems" + (f", {warned} warnings" if warned else ""))
