@@ -391,7 +391,7 @@ def test_bake_and_evaluate(small, tmp_path):
     from priorbake.evaluate.evaluation import evaluate_cache
 
     scene = load_scene(str(small))
-    summary = bake(scene, PlaneSweepModel(num_planes=48), tmp_path / "demo.zarr")
+    summary = bake(scene, PlaneSweepModel(), tmp_path / "demo.zarr")
     assert summary.written == N_VIEWS and not summary.failed
     report = evaluate_cache(tmp_path / "demo.zarr", ["planesweep"])
     s = report.summary["planesweep"]
@@ -402,3 +402,26 @@ def test_bake_and_evaluate(small, tmp_path):
     assert s["ause_ratio"] < 0.5
     assert s["abs_rel_above"] < s["abs_rel_below"]
     assert math.isfinite(s["rmse"]) and 0 < s["delta_1_25"] <= 1
+
+
+def test_stereo_neighbours_drop_views_too_far_apart():
+    from priorbake.geometry.cameras import look_at
+    from priorbake.models.planesweep.model import stereo_neighbours
+
+    def ring(degrees):
+        return np.stack(
+            [
+                look_at((4 * math.cos(math.radians(a)), 4 * math.sin(math.radians(a)), 1.0))
+                for a in degrees
+            ]
+        )
+
+    # a dense ring (15 degrees apart) keeps every neighbour asked for
+    dense = stereo_neighbours(ring(range(0, 360, 15)), 4)
+    assert all(len(n) == 4 for n in dense) and set(dense[0]) == {1, 23, 2, 22}
+    # sparse views: the 2 nearest always, then only within 2.05 x the nearest's angle
+    sparse = stereo_neighbours(ring([0, 10, 40, 45, 50, 100]), 4)
+    assert sparse[0] == [1, 2]
+    # views within 10 degrees are always kept (forward-facing captures)
+    close = stereo_neighbours(ring([0, 1, 2, 3, 4, 5]), 4)
+    assert len(close[0]) == 4

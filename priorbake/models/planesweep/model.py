@@ -64,6 +64,7 @@ __all__ = [
     "depth_range_from_points",
     "neighbour_groups",
     "plane_homographies",
+    "stereo_neighbours",
 ]
 
 # the smoothing takes every second pixel of its disc: a quarter of the work
@@ -92,16 +93,23 @@ def depth_range_from_points(
     return float(lo / (1.0 + margin)), float(hi * (1.0 + margin))
 
 
-def depth_range_from_cameras(cam_from_world: np.ndarray, index: int) -> tuple[float, float]:
+def depth_range_from_cameras(
+    cam_from_world: np.ndarray, index: int, tan_half_fov: float | None = None
+) -> tuple[float, float]:
     """Sweep range from the cameras alone: the distance to the scene centre +- its extent.
 
     The scene centre is the point closest (least squares) to all optical axes,
-    which suits cameras looking inwards at an object; the extent is 0.75 x the
-    median camera distance to it.
+    which suits cameras looking inwards at an object. The extent is 0.75 x the
+    median camera distance to it; with ``tan_half_fov`` (of the narrower image
+    axis) it is at most the radius of the largest sphere about the centre that
+    every camera sees whole (distance x tan(half fov)), widened by 15 %: an
+    object that the views frame, as in 360-degree captures, lies within it.
+    Planes then go where the object is (3 x denser on lego than 0.75 x).
 
     Args:
         cam_from_world: (V, 3, 4) all cameras.
         index: the reference view.
+        tan_half_fov: tangent of the half field of view, or None.
     Returns:
         (near, far) in scene units.
     """
@@ -118,10 +126,58 @@ def depth_range_from_cameras(cam_from_world: np.ndarray, index: int) -> tuple[fl
     else:
         target = centres.mean(axis=0)
     dist = np.linalg.norm(centres - target, axis=1)
-    extent = 0.75 * float(np.median(dist))
+    share = 0.75 if tan_half_fov is None else min(0.75, 1.15 * float(tan_half_fov))
+    extent = share * float(np.median(dist))
     z = float(cam_from_world[index, 2, :3] @ target + cam_from_world[index, 2, 3])
     z = max(z, float(dist[index]) * 0.25, 1e-6)
     return max(z - extent, 0.25 * z), z + extent
+
+
+#: Beyond the nearest neighbours, a view is kept while the angle between its
+#: optical axis and the reference's is at most this multiple of the nearest
+#: neighbour's angle ...
+STEREO_ANGLE_RATIO = 2.05
+#: ... and at most this many degrees: a fronto-parallel window no longer
+#: matches across wider angles, and such a neighbour only blurs the pooled cost ...
+MAX_STEREO_ANGLE = 46.0
+#: ... while views within this many degrees are always kept (forward-facing captures).
+SMALL_STEREO_ANGLE = 10.0
+#: Neighbours kept whatever their angle (the nearest by pose), when there are that many.
+MIN_NEIGHBOURS = 2
+
+
+def stereo_neighbours(cam_from_world: np.ndarray, k: int) -> list[list[int]]:
+    """Up to ``k`` neighbours per view, nearest by pose, that make stereo pairs.
+
+    The candidates come in :func:`~priorbake.geometry.cameras.view_neighbours`'
+    order (centre distance and axis angle). The :data:`MIN_NEIGHBOURS` nearest
+    are kept; a further one only when the angle between its optical axis and
+    the reference's is within ``max(SMALL_STEREO_ANGLE, min(STEREO_ANGLE_RATIO
+    x the nearest's angle, MAX_STEREO_ANGLE))``. A dense ring (the demo: 15
+    degrees apart) keeps all ``k``; a 360-degree capture with few views
+    (lego_mini: 17 views, neighbours 8 to 50 degrees apart) drops the far
+    views, whose windows do not match.
+
+    Args:
+        cam_from_world: (V, 3, 4).
+        k: neighbours wanted per view.
+    Returns:
+        per view, its neighbour indices, nearest first.
+    """
+    cams = np.asarray(cam_from_world, dtype=np.float64)
+    candidates = view_neighbours(cams, max(2 * k, 8))
+    axes = cams[:, 2, :3] / np.linalg.norm(cams[:, 2, :3], axis=1, keepdims=True)
+    out = []
+    for i, row in enumerate(candidates):
+        row = [int(j) for j in row]
+        angles = np.degrees(np.arccos(np.clip(axes[row] @ axes[i], -1.0, 1.0)))
+        limit = max(
+            SMALL_STEREO_ANGLE,
+            min(STEREO_ANGLE_RATIO * float(angles[0]) if row else 0.0, MAX_STEREO_ANGLE),
+        )
+        kept = [j for m, j in enumerate(row) if m < MIN_NEIGHBOURS or angles[m] <= limit]
+        out.append(kept[:k])
+    return out
 
 
 def plane_homographies(
@@ -201,7 +257,7 @@ class PlaneSweepModel(PriorModel):
     def __init__(
         self,
         *,
-        num_planes: int = 64,
+        num_planes: int = 128,
         neighbours: int = 4,
         resolution: int | None = None,
         window: int = 7,
@@ -270,6 +326,12 @@ class PlaneSweepModel(PriorModel):
         return {
             "num_planes": self.num_planes,
             "neighbours": self.neighbours,
+            "neighbour_choice": (
+                f"nearest by pose; beyond the {MIN_NEIGHBOURS} nearest, only views whose optical "
+                f"axis is within max({SMALL_STEREO_ANGLE:g}, min({STEREO_ANGLE_RATIO:g} x the "
+                f"nearest's angle, {MAX_STEREO_ANGLE:g})) degrees"
+            ),
+            "depth_range_without_points": "the sphere every camera sees about the axes' meeting point, +15 %",
             "resolution": self.resolution,
             "window": self.window,
             "depth_range": None if self.depth_range is None else list(self.depth_range),
@@ -301,8 +363,8 @@ class PlaneSweepModel(PriorModel):
                 f"{scene.root}: plane sweep needs at least 2 posed views, the scene has {n_views}"
             )
         poses = np.stack([v.cam_from_world for v in scene.views])
-        nbrs = view_neighbours(poses, self.neighbours)
-        return [Batch(run=[i] + [int(j) for j in nbrs[i]], write=[i]) for i in range(n_views)]
+        nbrs = stereo_neighbours(poses, self.neighbours)
+        return [Batch(run=[i] + nbrs[i], write=[i]) for i in range(n_views)]
 
     def run(self, scene: Scene, batch: Batch, images: dict[int, LoadedImage]) -> BatchResult:
         predictions: dict[int, ViewPrediction] = {}
@@ -336,7 +398,9 @@ class PlaneSweepModel(PriorModel):
             if rng is not None:
                 return rng
         poses = np.stack([v.cam_from_world for v in scene.views])
-        return depth_range_from_cameras(poses, index)
+        w, h = view.size
+        tan_half = min(0.5 * w / view.K[0, 0], 0.5 * h / view.K[1, 1])
+        return depth_range_from_cameras(poses, index, tan_half)
 
     def sweep(
         self, scene: Scene, ref: int, sources: list[int], images: dict[int, LoadedImage]
