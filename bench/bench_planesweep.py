@@ -25,13 +25,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from priorbake.geometry.resample import scale_intrinsics  # noqa: E402
+from priorbake.models.planesweep.cost import _Warper  # noqa: E402
 from priorbake.models.planesweep.model import PlaneSweepModel, _grey, plane_homographies  # noqa: E402
 from priorbake.scene.colmap import load_colmap  # noqa: E402
 from priorbake.scene.images import load_image  # noqa: E402
 from priorbake.scene.synthetic import generate_scene  # noqa: E402
 
 
-def _floor(model: PlaneSweepModel, scene, ref: int, sources: list[int], images) -> float:
+def _floor(
+    model: PlaneSweepModel, scene, ref: int, sources: list[int], images, safe: bool = False
+) -> float:
     view = scene.views[ref]
     size = model._work_size(view)
     near, far = model.view_depth_range(scene, ref)
@@ -50,12 +53,18 @@ def _floor(model: PlaneSweepModel, scene, ref: int, sources: list[int], images) 
             )
         )
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    out = np.empty((size[1], size[0]), np.float32)
+    warpers = [_Warper(size, (g.shape[1], g.shape[0])) for g, _ in prepared]
     start = time.perf_counter()
     for d in range(model.num_planes):
-        for g, Hs in prepared:
-            cv2.warpPerspective(
-                g, Hs[d], size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
-            )
+        for (g, Hs), warper in zip(prepared, warpers, strict=True):
+            if safe:
+                # what the sweep does instead (never a homography to warpPerspective)
+                warper.homography(g, Hs[d], out)
+            else:
+                cv2.warpPerspective(
+                    g, Hs[d], size, dst=out, flags=flags, borderMode=cv2.BORDER_CONSTANT
+                )
     return time.perf_counter() - start
 
 
@@ -83,18 +92,21 @@ def main() -> None:
         images = {i: load_image(scene.views[i]) for b in batches for i in b.run}
         # per view, every repeat of both, interleaved so that load on the
         # machine falls on both alike
-        sweep_t, floor_t = [], []
+        sweep_t, floor_t, safe_t = [], [], []
         for batch in batches:
             ref, sources = batch.write[0], [j for j in batch.run if j != batch.write[0]]
-            runs_sweep, runs_floor = [], []
+            runs_sweep, runs_floor, runs_safe = [], [], []
             for _ in range(args.repeat):
                 t0 = time.perf_counter()
                 model.run(scene, batch, {i: images[i] for i in batch.run})
                 runs_sweep.append(time.perf_counter() - t0)
                 runs_floor.append(_floor(model, scene, ref, sources, images))
+                runs_safe.append(_floor(model, scene, ref, sources, images, safe=True))
             sweep_t.append(runs_sweep)
             floor_t.append(runs_floor)
-    sweep_t, floor_t = np.array(sweep_t), np.array(floor_t)
+            safe_t.append(runs_safe)
+    sweep_t, floor_t, safe_t = np.array(sweep_t), np.array(floor_t), np.array(safe_t)
+    safe_min = float(safe_t.min(axis=1).mean())
     sweep_min, floor_min = float(sweep_t.min(axis=1).mean()), float(floor_t.min(axis=1).mean())
     sweep_med = float(np.median(sweep_t, axis=1).mean())
     floor_med = float(np.median(floor_t, axis=1).mean())
@@ -111,6 +123,10 @@ def main() -> None:
     print(
         f"  ratio               min {sweep_min / floor_min:7.2f} x   median {sweep_med / floor_med:7.2f} x"
         "  (target <= 3)"
+    )
+    print(
+        f"  safe-warp floor     min {safe_min * 1e3:7.1f} ms  ({safe_min / floor_min:.2f} x the "
+        f"warpPerspective floor); sweep / safe-warp floor {sweep_min / safe_min:.2f} x"
     )
 
 
