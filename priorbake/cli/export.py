@@ -6,6 +6,8 @@ import click
 
 from priorbake.cli.common import out, user_errors
 
+FORMAT_NAMES = ["cmgs", "nerfstudio", "npy", "ply"]
+
 
 @click.command()
 @click.argument("cache_path", type=click.Path())
@@ -13,9 +15,11 @@ from priorbake.cli.common import out, user_errors
 @click.option(
     "--format",
     "fmt",
-    type=click.Choice(["cmgs", "nerfstudio", "npy"]),
+    type=click.Choice(FORMAT_NAMES),
     required=True,
-    help="cmgs: the authors' trainer (.pt beside images/); nerfstudio: depth .npy + transforms.json + dn-splatter normals; npy: plain arrays + cameras.json.",
+    help="cmgs: CMGS's .pt depth and confidence; nerfstudio: transforms.json, depth in mm, "
+    "dn-splatter normals, sparse_pc.ply; npy: every map by name + cameras.json; "
+    "ply: a coloured point cloud of the confident pixels.",
 )
 @click.option(
     "--out",
@@ -30,9 +34,21 @@ from priorbake.cli.common import out, user_errors
     help="The scene folder, if it moved since the bake.",
 )
 @click.option("--split", help="Blender scenes: the split [default: the baked one].")
-def export(cache_path, prior_name, fmt, out_dir, overwrite, scene_root, split):
+@click.option(
+    "--min-confidence",
+    type=click.FloatRange(0.0, 1.0),
+    help="nerfstudio: depth below it is written as 0 [default: 0]; ply: pixels below it are left out [default: 0.5].",
+)
+@click.option(
+    "--voxel-size",
+    type=click.FloatRange(min=0.0, min_open=True),
+    help="ply: average the points in voxels of this size (scene units).",
+)
+def export(
+    cache_path, prior_name, fmt, out_dir, overwrite, scene_root, split, min_confidence, voxel_size
+):
     """Write a cached prior in the layout another trainer reads."""
-    from priorbake.export.formats import export_cache
+    from priorbake.export.registry import export_cache
 
     with user_errors():
         result = export_cache(
@@ -43,11 +59,11 @@ def export(cache_path, prior_name, fmt, out_dir, overwrite, scene_root, split):
             overwrite=overwrite,
             scene_root=scene_root,
             split=split,
+            min_confidence=min_confidence,
+            voxel_size=voxel_size,
         )
     meta = result.metadata
-    out.print(f"{fmt}: {len(result)} files for {meta.get('views')} views -> {meta.get('out_dir')}")
-    out.print(
-        f"depth from {meta.get('depth_source')} ({meta.get('depth_units')} units), confidence: {meta.get('confidence')}"
-    )
-    for note in meta.get("notes", []):
+    what = f"{meta['points']} points" if "points" in meta else f"{meta['views']} views"
+    out.print(f"{fmt}: {len(result)} files for {what} of '{meta['prior']}' -> {meta['out_dir']}")
+    for note in meta["notes"]:
         out.print(f"note: {note}")

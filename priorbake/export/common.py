@@ -1,0 +1,249 @@
+"""What every export format shares: the export's context, the write plan, map helpers.
+
+An export is planned before anything is written: a list of (path, make_writer)
+pairs whose maps are read when their file is written. :func:`run_plan` checks
+every target first and refuses an existing one unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from priorbake.checks import require_float, require_shape
+from priorbake.errors import InputError
+
+__all__ = [
+    "BLENDER_LAYOUTS",
+    "ExportContext",
+    "ExportResult",
+    "Plan",
+    "Views",
+    "encode_normals_png",
+    "fill_nearest",
+    "opengl_from_cam_from_world",
+    "relpath",
+    "require_scene_depth",
+    "run_plan",
+    "save_npy",
+    "save_text",
+    "unique_stems",
+]
+
+BLENDER_LAYOUTS = ("blender", "nerf_synthetic", "shiny_blender")
+
+# (path, make_writer): make_writer() returns the function that writes the file.
+Plan = list[tuple[Path, Callable[[], Callable[[Path], None]]]]
+
+
+class ExportResult(list):
+    """The paths written (a ``list[Path]``), with ``metadata`` about the export.
+
+    metadata keys: format, prior (the group exported), model, out_dir,
+    depth_source ("depth" | None), confidence ("model" | "derived" | None),
+    views (exported), skipped (names of views not done), notes (one line per fact).
+    """
+
+    def __init__(self, paths, metadata: dict):
+        super().__init__(paths)
+        self.metadata = metadata
+
+
+@dataclass
+class ExportContext:
+    """One export's inputs, resolved: the cache, the prior group, where to write.
+
+    Attributes:
+        cache: the open :class:`priorbake.cache.reader.Cache`.
+        prior: the prior group exported (may be ``<name>+consistency``).
+        requested: the prior name the user asked for.
+        out_dir: the output folder.
+        scene_root: the scene folder (the cache's record of it, or ``--scene-root``).
+        blender: whether the scene is a Blender split.
+        split: the Blender split (``train`` for other layouts).
+        done: indices of the views done in the prior.
+        notes: one line per fact, shown by the CLI.
+    """
+
+    cache: object
+    prior: object
+    requested: str
+    out_dir: Path
+    scene_root: Path
+    blender: bool
+    split: str
+    done: list[int]
+    options: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def names(self) -> list[str]:
+        return self.cache.names
+
+
+class Views:
+    """One view's maps at a time (the plan is made up front, the maps read when written)."""
+
+    def __init__(self, prior):
+        self.prior = prior
+        self.index = None
+        self.view = None
+
+    def __call__(self, index: int):
+        if self.index != index:
+            self.view = self.prior[index]
+            self.index = index
+        return self.view
+
+
+def require_scene_depth(ctx: ExportContext, fmt: str) -> None:
+    """Refuse to write a prior's depth as depth unless it is in scene units in every view.
+
+    A raw model map (disparity, relative or metric depth of unknown scale) is
+    not depth in the scene's units; trainers would take it for that.
+    """
+    prior = ctx.prior
+    attrs = prior.attrs.get("depth") or {}
+    name = ctx.requested
+    raw_hint = f"or export the raw map by name with `priorbake export {ctx.cache.path} --prior {name} --format npy` (depth_model/)"
+    if "depth" not in prior.arrays and "depth_model" not in prior.arrays:
+        raise InputError(f"prior '{name}' has no depth; the {fmt} export needs depth")
+    if attrs.get("units") != "scene" or "depth" not in prior.arrays:
+        kind = attrs.get("kind", "unknown")
+        raise InputError(
+            f"prior '{name}' is not in scene units (its depth is the model's raw {kind} map); "
+            f"bake it on a scene with sparse points or cameras so it is aligned, {raw_hint}"
+        )
+    if attrs.get("aligned") == "partial":
+        unaligned = [ctx.names[i] for i in ctx.done if np.isnan(prior[i].alignment[0])]
+        if unaligned:
+            raise InputError(
+                f"prior '{name}': {len(unaligned)} views are not in scene units (e.g. {unaligned[0]!r}); "
+                f"bake those views with sparse points, {raw_hint}"
+            )
+
+
+def unique_stems(names: list[str], indices, stem_of: Callable[[str], str]) -> dict[int, str]:
+    """``{view index: file stem}``, refusing two views whose files would collide."""
+    stems = {int(i): stem_of(names[i]) for i in indices}
+    seen: dict[str, int] = {}
+    for i, stem in stems.items():
+        if stem in seen:
+            raise InputError(
+                f"views {names[seen[stem]]!r} and {names[i]!r} share the file stem {stem!r}, so their "
+                f"exported files would collide; export the splits or folders separately"
+            )
+        seen[stem] = i
+    return stems
+
+
+def relpath(path: Path, start: Path) -> str:
+    return Path(os.path.relpath(Path(path).resolve(), Path(start).resolve())).as_posix()
+
+
+def opengl_from_cam_from_world(cam_from_world: np.ndarray) -> np.ndarray:
+    """Camera-to-world in OpenGL axes (x right, y up, z backward) from an OpenCV ``[R|t]``.
+
+    The inverse of the Blender conversion (flip y and z columns, invert).
+
+    Args:
+        cam_from_world: (3, 4) float.
+    Returns:
+        (4, 4) float64.
+    """
+    cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
+    require_shape("cam_from_world", cam_from_world, (3, 4))
+    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+    c2w = np.eye(4)
+    c2w[:3, :3] = R.T
+    c2w[:3, 3] = -R.T @ t
+    c2w[:3, 1:3] *= -1.0
+    return c2w
+
+
+def fill_nearest(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Each invalid pixel takes the value of its nearest valid pixel (L2 distance).
+
+    Args:
+        values: (H, W) or (H, W, C) float.
+        valid: (H, W) bool; at least one True.
+    Returns:
+        A float32 copy of ``values`` with every pixel finite.
+    """
+    values = np.asarray(values)
+    require_float("values", values)
+    valid = np.asarray(valid, dtype=bool)
+    require_shape("valid", valid, values.shape[:2])
+    out = np.array(values, dtype=np.float32, copy=True)
+    if valid.all():
+        return out
+    if not valid.any():
+        raise InputError("fill_nearest: the map has no valid pixel to fill from")
+    # distanceTransform measures to the nearest zero pixel; the labels name it.
+    _, labels = cv2.distanceTransformWithLabels(
+        (~valid).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    rows, cols = np.nonzero(valid)
+    # Labels number the zero pixels in row-major scan order starting at 1.
+    src = labels - 1
+    out[~valid] = out[rows[src[~valid]], cols[src[~valid]]]
+    return out
+
+
+def encode_normals_png(normal: np.ndarray) -> np.ndarray:
+    """(H, W, 3) OpenCV-frame unit normals -> (H, W, 3) uint8 BGR for ``cv2.imwrite``.
+
+    RGB = round(255 (n_gl + 1) / 2) with n_gl = n * (1, -1, -1), the OpenGL camera
+    frame that dn-splatter decodes (``(2 rgb / 255 - 1) diag(1, -1, -1)``). Every
+    pixel must be finite: fill unknown normals before encoding.
+    """
+    n = np.asarray(normal, dtype=np.float32)
+    require_shape("normal", n, (None, None, 3))
+    if not np.isfinite(n).all():
+        raise InputError("encode_normals_png: the normal map has NaN pixels; fill them first")
+    n = n * np.array([1.0, -1.0, -1.0], np.float32)
+    rgb = np.clip(np.rint((n + 1.0) * 127.5), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(rgb[..., ::-1])
+
+
+def save_npy(array: np.ndarray) -> Callable[[Path], None]:
+    def write(path: Path) -> None:
+        np.save(path, np.ascontiguousarray(array, dtype=np.float32))
+
+    return write
+
+
+def save_text(text: str) -> Callable[[Path], None]:
+    def write(path: Path) -> None:
+        path.write_text(text, encoding="utf-8")
+
+    return write
+
+
+def save_json(doc: dict) -> Callable[[Path], None]:
+    return save_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+
+
+def run_plan(plan: Plan, overwrite: bool) -> list[Path]:
+    """Check every target, then write them in order."""
+    paths = [p for p, _ in plan]
+    if len(set(paths)) != len(paths):
+        raise InputError("export: two views map to the same file; check the view names")
+    if not overwrite:
+        for path in paths:
+            if path.exists() or path.is_symlink():
+                raise InputError(
+                    f"{path}: already exists; pass --overwrite to replace it, or another --out"
+                )
+    written = []
+    for path, make in plan:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        make()(path)
+        written.append(path)
+    return written
