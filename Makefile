@@ -15,7 +15,7 @@ DTU_SCENES := $(addprefix dtu/scan,24 37 40 55 63 65 69 83 97 105 106 110 114 11
 TNT_SCENES := $(addprefix tnt/,Barn Caterpillar Courthouse Ignatius Meetingroom Truck)
 SHINY_SCENES := $(addprefix shiny_blender/,car coffee helmet toaster)
 
-.PHONY: install test test-fast lint demo bench priors dtu tnt shiny feed-cmgs clean
+.PHONY: install test test-fast lint demo bench priors dtu tnt shiny feed-cmgs conformance clean
 
 install: $(VENV)/.installed
 
@@ -72,6 +72,32 @@ shiny:
 feed-cmgs:
 	$(MAKE) priors SCENES="$(SCENE)"
 	$(PRIORBAKE) export $(CACHE_DIR)/$(SCENE).zarr --prior $(PRIOR_NAME) --format cmgs
+
+# make conformance: nerfstudio's own dataparser and depth loader on a nerfstudio export, in a
+# venv of its own that reuses this venv's packages (torch included) through a .pth file, so
+# nothing CUDA is pulled: nerfstudio and the few modules its dataparser imports, --no-deps.
+# Skipped, with the reason, when they cannot be installed (no network, no wheel).
+CONFORMANCE_VENV ?= .venv-conformance
+NERFSTUDIO_SPEC ?= nerfstudio==1.1.5
+NERFSTUDIO_IMPORT_DEPS ?= jaxtyping viser msgspec websockets zstandard tensorboard absl-py
+# For load_3D_points (splatfacto's default); best effort: it needs the system's libusb.
+OPEN3D_SPEC ?= open3d-cpu==0.20.0
+conformance: install
+	@set -e; \
+	if [ ! -x $(CONFORMANCE_VENV)/bin/python ]; then $(BIN)/python -m venv $(CONFORMANCE_VENV); fi; \
+	$(BIN)/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])" \
+		> "$$($(CONFORMANCE_VENV)/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")/_priorbake_shared.pth"; \
+	if ! $(CONFORMANCE_VENV)/bin/python -c "import nerfstudio.data.dataparsers.nerfstudio_dataparser" >/dev/null 2>&1; then \
+		if ! log=$$($(CONFORMANCE_VENV)/bin/pip install --quiet --no-deps "$(NERFSTUDIO_SPEC)" $(NERFSTUDIO_IMPORT_DEPS) 2>&1); then \
+			echo "conformance: skipped (cannot install $(NERFSTUDIO_SPEC): $$(echo "$$log" | grep -v WARNING | tail -1))"; exit 0; \
+		fi; \
+		if ! err=$$($(CONFORMANCE_VENV)/bin/python -c "import nerfstudio.data.dataparsers.nerfstudio_dataparser" 2>&1); then \
+			echo "conformance: skipped (nerfstudio's dataparser does not import: $$(echo "$$err" | tail -1))"; exit 0; \
+		fi; \
+	fi; \
+	$(CONFORMANCE_VENV)/bin/python -c "import open3d" >/dev/null 2>&1 || \
+		$(CONFORMANCE_VENV)/bin/pip install --quiet --no-deps "$(OPEN3D_SPEC)" >/dev/null 2>&1 || true; \
+	PYTHONPATH=$(CURDIR) $(CONFORMANCE_VENV)/bin/python tests/export/conformance/nerfstudio_dataparser.py
 
 clean:
 	rm -rf demo-out .pytest_cache
