@@ -51,9 +51,7 @@ def write_scene(root: Path, layout: str, *, size=(48, 32), n_views=4, split="tra
     """A COLMAP scene (``images/NNNN.png``, sparse/0) or a Blender split (RGBA, no extension)."""
     if layout == "colmap":
         return write_colmap_scene(root, n_views=n_views, size=size)
-    return write_blender_scene(
-        root, n_views=n_views, size=size, split=split, with_extension=False
-    )
+    return write_blender_scene(root, n_views=n_views, size=size, split=split, with_extension=False)
 
 
 def bake(

@@ -176,7 +176,13 @@ def load_cameras(root: Path, layout: str, r: int) -> list[dict]:
         gt, mask, depth, conf = process_image(path, resolution, depth_path, conf_path)
         full_mask = mask.bool() if mask is not None else torch.ones_like(gt)[0:1].bool()
         out.append(
-            {"name": name, "resolution": resolution, "mask": full_mask, "depth": depth, "conf": conf}
+            {
+                "name": name,
+                "resolution": resolution,
+                "mask": full_mask,
+                "depth": depth,
+                "conf": conf,
+            }
         )
     return out
 

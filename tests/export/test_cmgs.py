@@ -128,8 +128,8 @@ def test_cmgs_alignment_recovers_a_known_scale(colmap_export):
         h, w = cam["resolution"][1], cam["resolution"][0]
         rendered = k * tv_resize(torch.from_numpy(truth).float()[None], (h, w))
         mask = cam["mask"].reshape(-1)
-        l, mu = align_depth(rendered.reshape(-1)[mask], cam["depth"].reshape(-1)[mask])
-        assert abs(float(l) / k - 1) < 0.01, float(l)
+        scale, mu = align_depth(rendered.reshape(-1)[mask], cam["depth"].reshape(-1)[mask])
+        assert abs(float(scale) / k - 1) < 0.01, float(scale)
         assert abs(float(mu)) < 0.02 * float(rendered.mean())
         zeros = torch.from_numpy(np.nan_to_num(prior[i].depth, nan=0.0))[None]
         lz, _ = align_depth(rendered.reshape(-1), tv_resize(zeros, (h, w)).reshape(-1))

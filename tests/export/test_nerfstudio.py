@@ -83,7 +83,9 @@ def test_depth_reads_back_in_scene_units_with_the_default_factor(colmap):
     dataparser_scale = 0.25  # any pose scale; nerfstudio multiplies depth by it too
     for frame, fname in zip(frames, fnames, strict=True):
         i = prior.names.index(fname.name)
-        depth = ns_depth(data / frame["depth_file_path"], meta["w"], meta["h"], 1e-3 * dataparser_scale)
+        depth = ns_depth(
+            data / frame["depth_file_path"], meta["w"], meta["h"], 1e-3 * dataparser_scale
+        )
         truth = prior[i].depth * dataparser_scale
         valid = np.isfinite(truth)
         np.testing.assert_allclose(depth[valid], truth[valid], rtol=1e-6)

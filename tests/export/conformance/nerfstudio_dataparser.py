@@ -26,8 +26,8 @@ import numpy as np
 
 def main() -> int:
     import nerfstudio
-    from nerfstudio.data.datasets.depth_dataset import DepthDataset
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+    from nerfstudio.data.datasets.depth_dataset import DepthDataset
 
     import priorbake
     from priorbake.export.registry import export_cache
@@ -61,7 +61,9 @@ def main() -> int:
             evals = parser.get_dataparser_outputs(split="val")
             frames = len(train.image_filenames) + len(evals.image_filenames)
             ok = frames == len(info.names)
-            print(f"{layout}: dataparser found {frames}/{len(info.names)} frames: {'ok' if ok else 'FAIL'}")
+            print(
+                f"{layout}: dataparser found {frames}/{len(info.names)} frames: {'ok' if ok else 'FAIL'}"
+            )
             failures += not ok
             dataset = DepthDataset(train)
             worst = 0.0
@@ -82,7 +84,9 @@ def main() -> int:
             if open3d_ok:
                 points = train.metadata.get("points3D_xyz")
                 ok = points is not None and len(points) > 0
-                print(f"{layout}: load_3D_points read {0 if points is None else len(points)} points: {'ok' if ok else 'FAIL'}")
+                print(
+                    f"{layout}: load_3D_points read {0 if points is None else len(points)} points: {'ok' if ok else 'FAIL'}"
+                )
                 failures += not ok
             else:
                 print(f"{layout}: load_3D_points skipped (open3d does not import: {open3d_reason})")
