@@ -63,6 +63,8 @@ from priorbake.export.common import (
     save_npy,
 )
 from priorbake.export.ply import fuse_points, write_ply
+from priorbake.geometry.resample import scale_intrinsics
+from priorbake.scene.images import read_image_size
 
 __all__ = [
     "DEPTH_UNIT_SCALE",
@@ -210,11 +212,22 @@ def plan_nerfstudio(ctx: ExportContext) -> Plan:
             f"image names sort differently as text and as numbers (dn-splatter pairs normals by position): "
             f"linked them as {ORDERED_DIR}/ with zero-padded names"
         )
-    sizes, Ks = ctx.cache.sizes, ctx.cache.K
-    shared = {json.dumps(_intrinsics_fields(Ks[i], sizes[i])) for _, _, i in frames}
+    # The images may be larger than the stored maps (a bake at --scale): cameras and
+    # maps go out at the image's size, which dn-splatter's normal loss needs.
+    image_sizes = [read_image_size(p) for p in images]
+    intrinsics = [
+        _intrinsics_fields(
+            scale_intrinsics(ctx.cache.K[i], tuple(ctx.cache.sizes[i]), size)
+            if tuple(int(s) for s in ctx.cache.sizes[i]) != tuple(size)
+            else ctx.cache.K[i],
+            size,
+        )
+        for (_, _, i), size in zip(frames, image_sizes, strict=True)
+    ]
+    shared = {json.dumps(f) for f in intrinsics}
     if len(shared) == 1:
-        meta.update(_intrinsics_fields(Ks[frames[0][2]], sizes[frames[0][2]]))
-    views = Views(prior)
+        meta.update(intrinsics[0])
+    views = _ViewsAt(prior, {i: size for (_, _, i), size in zip(frames, image_sizes, strict=True)})
     plan: Plan = []
     has_normal = "normal" in prior.arrays
     if has_normal:
@@ -227,7 +240,7 @@ def plan_nerfstudio(ctx: ExportContext) -> Plan:
             image = links[k][0]
         frame["file_path"] = relpath(image, out_dir) if not links else f"{ORDERED_DIR}/{image.name}"
         if len(shared) != 1:
-            frame.update(_intrinsics_fields(Ks[i], sizes[i]))
+            frame.update(intrinsics[k])
         frame["depth_file_path"] = f"depths/{stem}.npy"
         plan.append(
             (
@@ -252,6 +265,21 @@ def plan_nerfstudio(ctx: ExportContext) -> Plan:
     plan.append((out_dir / PLY_NAME, lambda: _ply_writer(ctx)))
     plan.append((out_dir / "transforms.json", lambda: save_json(meta)))
     return plan
+
+
+class _ViewsAt(Views):
+    """Views at their image's size (the maps resampled when the bake was scaled)."""
+
+    def __init__(self, prior, sizes: dict[int, tuple[int, int]]):
+        super().__init__(prior)
+        self.sizes = sizes
+
+    def __call__(self, index: int):
+        view = super().__call__(index)
+        size = tuple(int(s) for s in self.sizes[index])
+        if tuple(view.size) != size:
+            self.view = view = view.resized(*size)
+        return view
 
 
 def _refuse_stray_normals(out_dir: Path, stems: list[str]) -> None:

@@ -198,3 +198,25 @@ def test_ordered_stems():
     assert ordered_stems([Path("a/0001.png"), Path("a/0000.png")]) == ["0001", "0000"]
     assert ordered_stems([Path("t/r_0.png"), Path("t/r_10.png"), Path("t/r_2.png")]) is None
     assert ordered_stems([Path("x/a.png"), Path("y/a.png")]) is None
+
+
+def test_a_bake_at_a_smaller_scale_goes_out_at_the_image_size(tmp_path):
+    """Cameras and maps at the image's size: dn-splatter does not resize normal maps."""
+    info = write_scene(tmp_path / "s", "colmap", size=(24, 16), n_views=2)
+    cache = bake(tmp_path / "s", tmp_path / "c.zarr", info)
+    for name in info.names:  # the images are now twice the stored maps' size
+        path = tmp_path / "s" / "images" / name
+        cv2.imwrite(str(path), cv2.resize(cv2.imread(str(path)), (48, 32)))
+    export_cache(cache, "vggt", "nerfstudio", tmp_path / "ns")
+    meta = json.loads((tmp_path / "ns" / "transforms.json").read_text())
+    K = priorbake.open_cache(cache).K[0]
+    assert (meta["w"], meta["h"]) == (48, 32)
+    assert (meta["fl_x"], meta["cx"], meta["fl_y"], meta["cy"]) == (
+        2 * K[0, 0],
+        2 * K[0, 2],
+        2 * K[1, 1],
+        2 * K[1, 2],
+    )
+    normal = Image.open(tmp_path / "ns" / "normals_from_pretrain" / "0000.png")
+    assert normal.size == (48, 32)
+    assert np.load(tmp_path / "ns" / "depths" / "0000.npy").shape == (32, 48)
