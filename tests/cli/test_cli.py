@@ -58,7 +58,7 @@ def test_run_then_inspect_with_defaults(project):
     assert "validate: no problems" in result.output
     assert "alignment: 4 views aligned" in result.output
     sheet = cv2.imread(str(root / "scan1.png"))
-    assert sheet is not None and sheet.shape[1] == 4 * 200
+    assert sheet is not None and sheet.shape[1] == 4 * 240
     report = json.loads(run("inspect", "cache/dtu/scan1.zarr", "--json").output)
     prior = report["priors"]["depth-anything-v2"]
     assert prior["done"] == 4 and prior["arrays"]["depth"]["dtype"] == "float32"
