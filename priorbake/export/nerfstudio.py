@@ -316,18 +316,16 @@ def _normal_writer(view, which: int):
     def write(path: Path) -> None:
         normal = view.normal
         valid = np.isfinite(normal).all(axis=-1)
-        if not valid.any():
-            # No normal anywhere in the view: the camera-facing one, flagged as filled.
-            normal = np.zeros_like(normal)
-            normal[..., 2] = -1.0
-            valid_fill = np.ones(valid.shape, bool)
-            filled = fill_nearest(normal, valid_fill)
-        else:
+        if which == 1:
+            image = np.where(valid, 255, 0).astype(np.uint8)
+        elif valid.any():
             filled = fill_nearest(np.where(valid[..., None], normal, 0.0), valid)
             filled /= np.linalg.norm(filled, axis=-1, keepdims=True)
-        image = (
-            encode_normals_png(filled) if which == 0 else np.where(valid, 255, 0).astype(np.uint8)
-        )
+            image = encode_normals_png(filled)
+        else:  # no normal anywhere in the view: the camera-facing one (the mask says so)
+            facing = np.zeros(normal.shape, np.float32)
+            facing[..., 2] = -1.0
+            image = encode_normals_png(facing)
         if not cv2.imwrite(str(path), image):
             raise InputError(f"{path}: could not write the PNG; check the folder is writable")
 
