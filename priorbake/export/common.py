@@ -31,6 +31,7 @@ __all__ = [
     "relpath",
     "require_scene_depth",
     "run_plan",
+    "save_json",
     "save_npy",
     "save_text",
     "unique_stems",
