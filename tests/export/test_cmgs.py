@@ -212,7 +212,6 @@ def test_without_torch_says_how_to_install(colmap_export, tmp_path, monkeypatch)
 
 
 def test_missing_export_folder_is_what_cmgs_trips_on(tmp_path):
-    info = write_scene(tmp_path / "s", "colmap", n_views=2)
+    write_scene(tmp_path / "s", "colmap", n_views=2)
     with pytest.raises(CMGSLoadError, match="depth_vggt_path"):
         load_cameras(tmp_path / "s", "colmap", 1)
-    del info
