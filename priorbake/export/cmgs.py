@@ -104,6 +104,12 @@ def plan_cmgs(ctx: ExportContext) -> Plan:
     ctx.prior = _confidence_source(ctx)
     require_scene_depth(ctx, "cmgs")
     done = [i for i in ctx.done if bool(ctx.prior.done[i])]
+    missing = [ctx.names[i] for i in range(len(ctx.names)) if i not in set(done)]
+    if missing:
+        raise InputError(
+            f"prior '{ctx.prior.name}' has {len(missing)} views not done (e.g. {missing[0]!r}) and CMGS loads "
+            f"a depth and a confidence file for every view; finish the bake (rerun `priorbake run`), then export"
+        )
     ctx.done = done
     stems = unique_stems(ctx.names, done, lambda n: cmgs_stem(n, ctx.blender))
     if ctx.blender:

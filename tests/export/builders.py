@@ -63,8 +63,9 @@ def bake(
     hole_fraction: float = 0.3,
     consistency: bool = False,
     priors: tuple[str, ...] = ("vggt", "mono", "mono_aligned"),
+    views: int | None = None,
 ) -> Path:
-    """Write ``cache_path`` for the scene at ``root`` with the priors above."""
+    """Write ``cache_path`` for the scene at ``root`` with the priors above (the first ``views``)."""
     scene = load_scene(root, split=split)
     assert [v.name for v in scene.views] == list(info.names)
     rng = np.random.default_rng(1)
@@ -82,7 +83,7 @@ def bake(
             writers["mono_aligned+consistency"] = cw.prior(
                 "mono_aligned+consistency", attrs, has_confidence=True
             )
-        for i in range(len(info.names)):
+        for i in range(len(info.names) if views is None else views):
             truth = info.depth[i].astype(np.float32)
             hole = holes(truth.shape, hole_fraction, seed=10 + i) | ~np.isfinite(truth)
             depth = np.where(hole, np.nan, truth).astype(np.float32)

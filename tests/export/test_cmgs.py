@@ -215,3 +215,16 @@ def test_missing_export_folder_is_what_cmgs_trips_on(tmp_path):
     write_scene(tmp_path / "s", "colmap", n_views=2)
     with pytest.raises(CMGSLoadError, match="depth_vggt_path"):
         load_cameras(tmp_path / "s", "colmap", 1)
+
+
+def test_a_partial_prior_is_refused(tmp_path):
+    """CMGS opens both files of every camera, so a missing view would crash it at load."""
+    info = write_scene(tmp_path / "s", "colmap", n_views=3)
+    cache = bake(tmp_path / "s", tmp_path / "c.zarr", info, views=2)
+    with pytest.raises(InputError) as err:
+        export_cache(cache, "vggt", "cmgs", tmp_path / "out")
+    assert str(err.value) == (
+        "prior 'vggt' has 1 views not done (e.g. '0002.png') and CMGS loads a depth and a confidence "
+        "file for every view; finish the bake (rerun `priorbake run`), then export"
+    )
+    assert not (tmp_path / "out").exists()
