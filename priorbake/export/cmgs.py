@@ -112,6 +112,10 @@ def plan_cmgs(ctx: ExportContext) -> Plan:
         )
     ctx.done = done
     stems = unique_stems(ctx.names, done, lambda n: cmgs_stem(n, ctx.blender))
+    if ctx.out_dir.resolve() != ctx.scene_root.resolve():
+        ctx.notes.append(
+            f"CMGS looks for these folders in the scene folder ({ctx.scene_root}); move them there"
+        )
     if ctx.blender:
         base = ctx.out_dir / "vggt" / ctx.split
         depth_dir, conf_dir = base / "depth", base / "conf"

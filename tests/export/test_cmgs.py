@@ -167,7 +167,8 @@ def test_prior_without_confidence_exports_its_consistency_group(tmp_path):
     assert result.metadata["prior"] == "mono_aligned+consistency"
     assert result.metadata["notes"] == [
         "prior 'mono_aligned' has no confidence of its own: exported "
-        "'mono_aligned+consistency' (multi-view consistency)"
+        "'mono_aligned+consistency' (multi-view consistency)",
+        f"CMGS looks for these folders in the scene folder ({tmp_path / 's'}); move them there",
     ]
     derived = priorbake.open_cache(cache).prior("mono_aligned+consistency")[0]
     conf = torch.load(tmp_path / "out" / "conf_vggt" / "0000_conf.pt", weights_only=True)
