@@ -1,6 +1,6 @@
 """Plane sweep on real inputs: coverage of the foreground and cross-view consistency.
 
-On ../shared/data/lego_mini (17 NeRF-synthetic views of 800 x 800 on a sphere
+On lego_mini from the optional test data ($PRIORBAKE_TEST_DATA/lego_mini: 17 NeRF-synthetic views of 800 x 800 on a sphere
 around the object, alpha masks; not shipped with priorbake) it bakes the
 plane-sweep prior as ``priorbake run --model planesweep`` does and prints,
 over the foreground (alpha > 0):
@@ -14,12 +14,13 @@ over the foreground (alpha > 0):
 Then it runs ``priorbake demo``'s bake and evaluation and prints its targets
 (README's demo targets).
 
-    .venv/bin/python bench/bench_planesweep_real.py [--data ../shared/data/lego_mini] [--scale 0.5]
+    .venv/bin/python bench/bench_planesweep_real.py [--data DIR] [--scale 0.5]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -94,7 +95,7 @@ def demo(out: Path) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    default = Path(__file__).resolve().parents[2] / "shared" / "data" / "lego_mini"
+    default = Path(os.environ.get("PRIORBAKE_TEST_DATA", "data")) / "lego_mini"
     parser.add_argument("--data", type=Path, default=default)
     parser.add_argument("--scale", type=float, default=0.5)
     parser.add_argument("--no-demo", action="store_true")

@@ -127,7 +127,9 @@ def resize_depth_edge_aware(
     lo_t = resize_map(lo, (w, h), "nearest")
     hi_t = resize_map(hi, (w, h), "nearest")
     nan_t = resize_map(any_nan, (w, h), "nearest")
-    with np.errstate(invalid="ignore"):
+    # windows without a finite value hold -+FLT_MAX (OpenCV's border for erode
+    # and dilate) or -+inf: their difference overflows, and they are edges anyway
+    with np.errstate(invalid="ignore", over="ignore"):
         edge = nan_t | ~((hi_t - lo_t) <= relative_jump * np.abs(lo_t))
     return np.where(edge | ~np.isfinite(smooth), nearest, smooth).astype(np.float32)
 
