@@ -86,11 +86,16 @@ def lego(data: Path, scale: float, model: PlaneSweepModel, out: Path) -> dict:
     }
 
 
-def demo(out: Path) -> dict:
+def demo(out: Path) -> list[str]:
     from priorbake.demo import run_demo
 
     result = run_demo(out / "demo")
-    return result.report.targets() if hasattr(result.report, "targets") else result
+    lines = []
+    for check in result.evaluation.target_checks(result.summary.prior):
+        value = "-" if check["value"] is None else f"{check['value']:.4g}"
+        verdict = "met" if check["ok"] else "missed"
+        lines.append(f"  {check['name']} {check['op']} {check['bound']}: {value} ({verdict})")
+    return lines
 
 
 def main() -> None:
@@ -116,7 +121,8 @@ def main() -> None:
         else:
             print(f"{args.data}: absent, lego_mini skipped")
         if not args.no_demo:
-            print(demo(out))
+            print("demo scene (priorbake demo), plane sweep defaults:")
+            print("\n".join(demo(out)))
 
 
 if __name__ == "__main__":
