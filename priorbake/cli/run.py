@@ -245,6 +245,14 @@ def print_summary(summary) -> None:
         table.add_row(
             "alignment", ", ".join(f"{k}: {v}" for k, v in sorted(summary.methods.items()))
         )
+    unaligned = [(n, why) for n, why in getattr(summary, "unaligned", {}).items() if why]
+    for name, why in unaligned[:3]:
+        table.add_row("not aligned", escape(f"{name}: {why}"))
+    if len(unaligned) > 3:
+        table.add_row(
+            "not aligned",
+            f"... and {len(unaligned) - 3} more views (inspect --json lists every reason)",
+        )
     table.add_row("status", summary.status)
     for name, reason in summary.failed.items():
         table.add_row("failed", escape(f"{name}: {reason}"))

@@ -125,3 +125,23 @@ def test_each_kind_of_poor_prior_warns(scene):
     ]
     strict = run("inspect", path, "--strict")
     assert strict.exit_code == 1 and "4 warnings" in strict.output.strip().splitlines()[-1]
+
+
+def test_run_says_why_views_are_not_aligned(scene, tmp_path, monkeypatch):
+    root, loaded = scene
+    weights = root / "negative_cli.onnx"
+    da2_model(weights, scale=-2.0, offset=3.0)
+    result = run(
+        "run",
+        "--model",
+        "depth-anything-v2",
+        "--scene",
+        loaded.root,
+        "--weights",
+        weights,
+        "--cache-dir",
+        tmp_path / "cache",
+    )
+    assert result.exit_code == 0, result.output
+    lines = [line for line in result.output.splitlines() if line.strip().startswith("not aligned")]
+    assert len(lines) == 3 and "0000.png: fit rejected: scale -" in lines[0]
