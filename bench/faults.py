@@ -155,7 +155,15 @@ def kills(work: Path, n: int, seed: int) -> None:
             cache = work / f"kill{k}"
             shutil.rmtree(cache, ignore_errors=True)
             proc = priorbake(["run", *args, "--cache-dir", cache], work)
-            time.sleep(rng.uniform(0.8 * created, wall))
+            # Half the kills at a random instant of the whole run, half at a random instant
+            # of the bake proper (after the store appears): a loaded machine's start-up time
+            # varies more than a small scene's bake lasts.
+            if k % 2 == 0:
+                time.sleep(rng.uniform(0.0, wall))
+            else:
+                while not (cache / "dtu" / "s.zarr" / "zarr.json").exists() and proc.poll() is None:
+                    time.sleep(0.005)
+                time.sleep(rng.uniform(0.0, wall - created))
             proc.send_signal(signal.SIGKILL)
             proc.communicate()
             store = cache / "dtu" / "s.zarr"
@@ -170,8 +178,8 @@ def kills(work: Path, n: int, seed: int) -> None:
             f"SIGKILL at a random instant, rerun equals uninterrupted: {label}",
             ok,
             n,
-            f"(uninterrupted run {wall:.1f} s, store created at {created:.1f} s; kills drawn in "
-            f"[{0.8 * created:.1f}, {wall:.1f}] s, {wrote} after the store existed)",
+            f"(uninterrupted run {wall:.1f} s, its store created at {created:.1f} s; "
+            f"{wrote} of the kills after the store existed)",
         )
 
 

@@ -25,10 +25,11 @@ import numpy as np
 
 from priorbake.bake.align import (
     ViewFailed,
+    acceptance_attrs,
+    align_pass,
+    align_view,
     check_prediction,
     finish_view,
-    pass_similarity,
-    scene_depth,
 )
 from priorbake.bake.provenance import image_digests, scene_digests
 from priorbake.cache.writer import CacheWriter, PriorWriter
@@ -45,9 +46,11 @@ __all__ = ["MIN_MAP_SIDE", "BakeSummary", "bake", "prior_attrs", "scale_scene"]
 MIN_MAP_SIDE = 16
 
 _NOTE_UNALIGNED = (
-    "not aligned to scene units (no sparse points{sim}): depth and alignment are NaN, "
+    "not aligned to scene units ({why}): depth and alignment are NaN, "
     "the model's output is kept in depth_model"
 )
+#: Methods that are a fit to the sparse points (per view or per pass).
+_SPARSE_METHODS = ("sparse", "sparse_weighted", "pass", "pass_weighted")
 
 
 @dataclass
@@ -64,6 +67,8 @@ class BakeSummary:
     seconds: float = 0.0
     seconds_in_model: float = 0.0
     methods: dict[str, int] = field(default_factory=dict)
+    #: why each view written by this run is not aligned (None: it is)
+    unaligned: dict[str, str | None] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     status: str = "partial"
 
@@ -270,9 +275,14 @@ class _Writer(threading.Thread):
     ) -> None:
         """Write a pass's views; ``batch`` is the pass as run (``planned`` less unusable images)."""
         result = self.model.finish(self.scene, batch, result)
-        similarity = None
-        if result.cam_from_world:
-            similarity = pass_similarity(result.cam_from_world, self.scene.views)
+        offered = align_pass(
+            self.scene.views,
+            batch,
+            result,
+            self.model.depth_kind,
+            masks,
+            getattr(self.model, "alignment", "view"),
+        )
         for i in write:
             view = self.scene.views[i]
             pred = result.predictions.get(i)
@@ -280,7 +290,7 @@ class _Writer(threading.Thread):
                 if pred is None:
                     raise ViewFailed("the model returned no prediction for this view")
                 check_prediction(pred, view.size, self.model.allows_nan)
-                out = finish_view(view, pred, self.model.depth_kind, masks.get(i), similarity)
+                out = finish_view(view, pred, self.model.depth_kind, masks.get(i), offered)
             except ViewFailed as exc:
                 self._fail(i, str(exc), "prediction")
                 continue
@@ -291,28 +301,28 @@ class _Writer(threading.Thread):
                 confidence=out.confidence,
                 confidence_raw=out.confidence_raw,
                 normal=out.normal,
-                alignment=out.alignment,
+                alignment=out.alignment.as_array(),
+                alignment_method=out.alignment.code,
                 state={
                     "method": out.method,
                     "normal_source": "model" if pred.normal is not None else "depth",
                     "image_sha256": self.image_digests[i],
+                    "unaligned_reason": out.alignment.reason or "",
                 },
             )
             self.summary.methods[out.method] = self.summary.methods.get(out.method, 0) + 1
-            if out.method == "none" and isinstance(similarity, str):
-                note = f"no per-pass similarity to fall back on: {similarity}"
-                if note not in self.summary.notes:
-                    self.summary.notes.append(note)
+            if self.model.depth_kind not in ("scene", "none"):
+                self.summary.unaligned[view.name] = out.alignment.reason
             if self.seams is not None:
-                depth = None if out.method == "none" else np.asarray(out.depth, np.float32)
-                self.seams.own(i, depth)
+                aligned = out.alignment.aligned
+                self.seams.own(i, np.asarray(out.depth, np.float32) if aligned else None)
             self.summary.written += 1
             if self.progress is not None:
                 self.progress(1)
         if self.seams is not None:
-            self._check_context(planned, batch, result, masks, similarity)
+            self._check_context(planned, batch, result, masks, offered)
 
-    def _check_context(self, planned, batch, result, masks, similarity) -> None:
+    def _check_context(self, planned, batch, result, masks, offered) -> None:
         for j in batch.run:
             pred = result.predictions.get(j)
             if j in planned.write or pred is None or pred.depth_model is None:
@@ -320,14 +330,14 @@ class _Writer(threading.Thread):
             conf = None
             if pred.confidence_raw is not None:
                 conf = normalize_confidence(pred.confidence_raw.astype(np.float32), masks.get(j))
-            depth, _, method = scene_depth(
+            depth, alignment = align_view(
                 self.scene.views[j],
                 pred.depth_model.astype(np.float32),
                 self.model.depth_kind,
                 conf,
-                similarity,
+                offered,
             )
-            if method != "none":
+            if alignment.aligned:
                 self.seams.context(j, planned, np.asarray(depth, np.float32))
 
 
@@ -555,32 +565,46 @@ def _finish_attrs(prior: PriorWriter, model: PriorModel, writer: _Writer) -> Non
     attrs = prior.attrs
     done = prior.done
     stored = prior.read_state("method")
-    methods = Counter(str(m) for m, d in zip(stored, done, strict=True) if d and m)
-    methods = dict(sorted(methods.items())) if stored is not None else {}
+    methods = {}
+    if stored is not None:
+        counts = Counter(str(m) for m, d in zip(stored, done, strict=True) if d and m)
+        methods = dict(sorted(counts.items()))
     depth = dict(attrs["depth"])
     if model.depth_kind not in ("scene", "none"):
-        aligned = [m for m in methods if m in ("sparse", "sim3") and methods[m]]
+        aligned = {
+            "sparse" if m in _SPARSE_METHODS else m
+            for m in methods
+            if m in (*_SPARSE_METHODS, "sim3") and methods[m]
+        }
         unaligned = methods.get("none", 0)
         if aligned and not unaligned:
-            depth["aligned"] = aligned[0] if len(aligned) == 1 else "partial"
+            depth["aligned"] = aligned.pop() if len(aligned) == 1 else "partial"
             depth["units"] = "scene"
         elif aligned:
             depth["aligned"], depth["units"] = "partial", "scene"
         else:
             depth["aligned"], depth["units"] = "none", "model"
+        stored = prior.read_state("unaligned_reason")
+        reasons = {}
+        if stored is not None:
+            reasons = {prior.names[i]: str(r) for i, r in enumerate(stored) if done[i] and r}
         if unaligned:
-            sim = (
-                ", no predicted cameras"
-                if model.depth_kind != "relative"
-                else ", no usable similarity"
+            distinct = set(reasons.values())
+            why = (
+                distinct.pop()
+                if len(distinct) == 1
+                else "the reason per view is in depth.alignment.unaligned"
             )
-            depth["note"] = f"{unaligned} views " + _NOTE_UNALIGNED.format(sim=sim)
+            depth["note"] = f"{unaligned} views " + _NOTE_UNALIGNED.format(why=why)
         else:
             depth.pop("note", None)
         depth["alignment"] = {
             "views": methods,
             "space": "inverse_depth" if model.depth_kind == "disparity" else "depth",
             "rmse_units": "scene",
+            "mode": getattr(model, "alignment", "view"),
+            "acceptance": acceptance_attrs(),
+            "unaligned": reasons,
         }
     update = {}
     if writer.seams is not None:

@@ -17,6 +17,8 @@ ARRAY_DTYPES = {
     "confidence_raw": "float32",
     "normal": "float16",
     "alignment": "float64",
+    # a code per view, table in attrs depth.alignment.acceptance.codes (bake.align.METHOD_CODES)
+    "alignment_method": "uint8",
     "done": "bool",
 }
 
