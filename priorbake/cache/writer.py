@@ -434,7 +434,7 @@ class CacheWriter:
         width, height = int(sizes[:, 0].max()), int(sizes[:, 1].max())
         arrays = ["normal", "alignment", "done"]
         if has_depth:
-            arrays = ["depth", "depth_model", *arrays]
+            arrays = ["depth", "depth_model", "alignment_method", *arrays]
         if has_confidence:
             arrays += ["confidence", "confidence_raw"]
         arrays = sorted(arrays)
@@ -460,7 +460,7 @@ class CacheWriter:
                 shape, chunks = (n, height, width, 3), (1, height, width, 3)
             elif array == "alignment":
                 shape, chunks = (n, 3), (1, 3)
-            elif array == "done":
+            elif array in ("done", "alignment_method"):
                 shape, chunks = (n,), (1,)
             else:
                 shape, chunks = (n, height, width), (1, height, width)
@@ -642,15 +642,18 @@ class PriorWriter:
         confidence_raw: np.ndarray | None = None,
         normal: np.ndarray | None = None,
         alignment: tuple[float, float, float] | np.ndarray | None = None,
+        alignment_method: int | None = None,
         state: dict | None = None,
         mark_done: bool = True,
     ) -> None:
         """Write one view's maps at its own size (h, w); they are NaN-padded to (H, W).
 
         Maps: depth, depth_model, confidence, confidence_raw (h, w); normal (h, w, 3);
-        alignment (3,) = scale, shift, rmse. A map that is None is left as it is.
-        ``state`` holds per-view values (``{"method": "sparse"}``), written before
-        ``done``; a view marked done has its failure cleared.
+        alignment (3,) = scale, shift, rmse; alignment_method a uint8 code
+        (bake.align.METHOD_CODES; ignored by groups written before it existed).
+        A map that is None is left as it is. ``state`` holds per-view values
+        (``{"method": "sparse"}``), written before ``done``; a view marked done has
+        its failure cleared.
         """
         width, height = (int(s) for s in self.sizes[index])
         maps = {
@@ -689,6 +692,8 @@ class PriorWriter:
             self._chunks["alignment"].write(
                 index, np.asarray(alignment, dtype=np.float64).reshape(1, 3)[0]
             )
+        if alignment_method is not None and "alignment_method" in self.arrays:
+            self._chunks["alignment_method"].write(index, np.asarray(alignment_method, np.uint8))
         state = dict(state or {})
         if mark_done and self._state_array("failure") is not None:
             state.setdefault("failure", "")
@@ -698,13 +703,13 @@ class PriorWriter:
         if mark_done:
             # Every chunk of a done view exists (a map not given is written as
             # its fill value), so that a missing chunk is known to be damage.
+            given = set(checked)
+            given |= {"alignment"} if alignment is not None else set()
+            given |= {"alignment_method"} if alignment_method is not None else set()
             for key, chunks in self._chunks.items():
-                if key != "done" and key not in checked and chunks.supported:
-                    if key != "alignment" or alignment is None:
-                        if not chunks.path(index).exists():
-                            chunks.write(
-                                index, np.full(chunks.chunk_shape, chunks.fill, chunks.dtype)
-                            )
+                if key != "done" and key not in given and chunks.supported:
+                    if not chunks.path(index).exists():
+                        chunks.write(index, np.full(chunks.chunk_shape, chunks.fill, chunks.dtype))
             self._chunks["done"].write(index, np.ones((), dtype=bool))
 
     def mark_failed(self, index: int, reason: str, code: str = "prediction") -> None:

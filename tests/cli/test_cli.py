@@ -68,7 +68,7 @@ def test_run_then_inspect_with_defaults(project):
     assert "validate: no problems" in result.output
     assert "alignment: 4 views aligned" in result.output
     sheet = cv2.imread(str(root / "scan1.png"))
-    assert sheet is not None and sheet.shape[1] == 4 * 200
+    assert sheet is not None and sheet.shape[1] == 4 * 240
     report = json.loads(run("inspect", "cache/dtu/scan1.zarr", "--json").output)
     prior = report["priors"]["depth-anything-v2"]
     assert prior["done"] == 4 and prior["arrays"]["depth"]["dtype"] == "float32"
@@ -358,7 +358,11 @@ def test_user_spec_model_runs_under_its_own_name(project):
     assert prior.attrs["depth"]["kind"] == "metric" and prior.attrs["options"]["spec"].endswith(
         "my.toml"
     )
-    assert prior.attrs["depth"]["aligned"] == "sparse"
+    # the stand-in's depth is a colour channel, unrelated to the scene's depth:
+    # every view is rejected, with the fit's numbers
+    unaligned = prior.attrs["depth"]["alignment"]["unaligned"]
+    assert prior.attrs["depth"]["aligned"] == "none" and len(unaligned) == len(prior)
+    assert all(why.startswith("fit rejected: ") for why in unaligned.values())
     (root / "bad.toml").write_text(USER_SPEC.replace('kind = "metric_depth"', 'kind = "height"'))
     bad = run("run", "--model", "my-metric", "--spec", "bad.toml", "--scene", "dtu/scan1")
     assert bad.exit_code == 2
