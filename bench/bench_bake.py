@@ -214,8 +214,11 @@ def profile_bake(scene_dir: Path, weights: Path, cache: Path) -> dict:
 
 
 def cpu_outside(tmp: Path, scene: Path, pairs: int) -> dict:
+    # The images encode inverse depth (16-bit PNG) and the trivial model maps it
+    # back to a disparity, so every view's sparse fit is accepted and every step
+    # (fit, normals from the aligned depth, all arrays) runs as with a real model.
     trivial = tmp / "trivial.onnx"
-    da2_model(trivial)
+    da2_model(trivial, scale=2.0, offset=0.3)
     prof = profile_bake(scene, trivial, tmp / "profiled")
     shapes = input_shapes(scene, trivial)
     cache = tmp / "cache-trivial"
@@ -358,12 +361,21 @@ def main() -> None:
                     f"(pairs {_span(o['model_ratios'])}) (target <= 1.03)"
                 )
         if "cpu" not in skip:
-            c = cpu_outside(tmp, scene, args.pairs)
+            aligned_scene = tmp / "scene-inverse-depth"
+            write_colmap_scene(
+                aligned_scene,
+                n_views=args.views,
+                size=size,
+                n_points=400,
+                image_mode="inverse_depth",
+            )
+            c = cpu_outside(tmp, aligned_scene, args.pairs)
             p = c["profile"]
             per = 1000.0 / p["views"]
             print(
                 f"CPU outside the model, trivial model, in-process profile (thread CPU), "
-                f"{p['views']} views of {p['mp']:.2f} MP:"
+                f"{p['views']} views of {p['mp']:.2f} MP (16-bit PNGs), alignment "
+                f"{p['summary'].methods}:"
             )
             outside = 0.0
             for step, seconds in p["steps"].items():
