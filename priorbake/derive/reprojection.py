@@ -40,7 +40,8 @@ from collections.abc import Mapping, Sequence
 import cv2
 import numpy as np
 
-from priorbake.errors import InputError, ShapeError
+from priorbake.checks import Dims, as_K, check_array, check_shape, expected
+from priorbake.errors import InputError
 from priorbake.geometry.cameras import relative_pose
 from priorbake.geometry.confidence import normalize_confidence
 
@@ -58,28 +59,12 @@ _NAN = float("nan")
 # -- checks ---------------------------------------------------------------------
 
 
-def _depth_map(name: str, depth) -> np.ndarray:
-    depth = np.asarray(depth)
-    if depth.ndim != 2:
-        raise ShapeError(f"{name}: expected shape (H, W), got {depth.shape}")
-    if depth.dtype.kind != "f":
-        raise ShapeError(f"{name}: expected a float dtype, got {depth.dtype}")
-    return depth
-
-
 def _camera(name: str, K, cam_from_world) -> tuple[np.ndarray, np.ndarray]:
-    K = np.asarray(K, dtype=np.float64)
-    cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ShapeError(f"{name} K: expected shape (3, 3), got {K.shape}")
+    K = as_K(K, f"{name} K")
     if not np.allclose(K[2], (0.0, 0.0, 1.0)):
-        raise ShapeError(
-            f"{name} K: expected a pinhole matrix with last row (0, 0, 1), got {K[2].tolist()}"
-        )
-    if cam_from_world.shape != (3, 4):
-        raise ShapeError(
-            f"{name} cam_from_world: expected shape (3, 4), got {cam_from_world.shape}"
-        )
+        raise expected(f"{name} K", "a pinhole matrix with last row (0, 0, 1)", K[2].tolist())
+    cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
+    check_shape(f"{name} cam_from_world", cam_from_world, "3 4")
     return K, cam_from_world
 
 
@@ -173,7 +158,7 @@ def project_depth(ref_depth, ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_worl
         xy: (H, W, 2) float32 pixel coordinates in the neighbour, +0.5 convention.
         z: (H, W) float32 depth of the point in the neighbour's camera frame.
     """
-    depth = _clean_depth(_depth_map("ref_depth", ref_depth))
+    depth = _clean_depth(check_array("ref_depth", ref_depth, "H W", "floating"))
     ref_K, ref_cam_from_world = _camera("reference", ref_K, ref_cam_from_world)
     nbr_K, nbr_cam_from_world = _camera("neighbour", nbr_K, nbr_cam_from_world)
     G, q, _ = _relative_homography(ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_world)
@@ -205,8 +190,8 @@ def warp_depth(
         sampled: (H, W) float32 neighbour depth there (NaN outside its image).
     """
     flag = _interp_flag(interpolation)
-    depth = _clean_depth(_depth_map("ref_depth", ref_depth))
-    nbr = _clean_depth(_depth_map("nbr_depth", nbr_depth))
+    depth = _clean_depth(check_array("ref_depth", ref_depth, "H W", "floating"))
+    nbr = _clean_depth(check_array("nbr_depth", nbr_depth, "H W", "floating"))
     ref_K, ref_cam_from_world = _camera("reference", ref_K, ref_cam_from_world)
     nbr_K, nbr_cam_from_world = _camera("neighbour", nbr_K, nbr_cam_from_world)
     nbr, pad = _pad_for(flag, nbr)
@@ -316,7 +301,8 @@ def consistency_score(
         0 where no neighbour has evidence.
     """
     flag = _interp_flag(interpolation)
-    depth = _clean_depth(_depth_map("ref_depth", ref_depth))
+    ref_dims: Dims = {}
+    depth = _clean_depth(check_array("ref_depth", ref_depth, "H W", "floating", ref_dims))
     ref_K, ref_cam_from_world = _camera("reference", ref_K, ref_cam_from_world)
     if not tau > 0:
         raise InputError(f"tau: expected a positive relative depth error, got {tau}")
@@ -327,34 +313,32 @@ def consistency_score(
     nbr_cams_from_world = np.asarray(nbr_cams_from_world, dtype=np.float64).reshape(-1, 3, 4)
     k = len(nbr_depths)
     if nbr_Ks.shape[0] != k or nbr_cams_from_world.shape[0] != k:
-        raise ShapeError(
-            f"neighbours: expected {k} K and cam_from_world matrices for {k} depth maps, "
-            f"got {nbr_Ks.shape[0]} and {nbr_cams_from_world.shape[0]}"
+        raise expected(
+            "neighbours",
+            f"{k} K and cam_from_world matrices for {k} depth maps",
+            f"{nbr_Ks.shape[0]} and {nbr_cams_from_world.shape[0]}",
         )
     use_normals = ref_normal is not None
     if use_normals:
         ref_normal = np.asarray(ref_normal, dtype=np.float32)
-        if ref_normal.shape != depth.shape + (3,):
-            raise ShapeError(
-                f"ref_normal: expected shape {depth.shape + (3,)}, got {ref_normal.shape}"
-            )
+        check_shape("ref_normal", ref_normal, "H W 3", ref_dims)
         if nbr_normals is None or len(nbr_normals) != k:
             got = None if nbr_normals is None else len(nbr_normals)
-            raise ShapeError(f"nbr_normals: expected {k} normal maps with ref_normal, got {got}")
+            raise expected("nbr_normals", f"{k} normal maps with ref_normal", got)
     tau_normal = np.deg2rad(float(tau_normal_deg))
     ws = _Workspace(*depth.shape)
     acc = np.zeros(depth.shape, np.float32)
     count = np.zeros(depth.shape, np.float32)
     for n in range(k):
-        nbr_depth = _clean_depth(_depth_map(f"nbr_depths[{n}]", nbr_depths[n]))
+        nbr_dims: Dims = {}
+        nbr_depth = _clean_depth(
+            check_array(f"nbr_depths[{n}]", nbr_depths[n], "H W", "floating", nbr_dims)
+        )
         nbr_K, nbr_cfw = _camera(f"neighbour {n}", nbr_Ks[n], nbr_cams_from_world[n])
         nbr_normal = None
         if use_normals:
             nbr_normal = np.asarray(nbr_normals[n], dtype=np.float32)
-            if nbr_normal.shape != nbr_depth.shape + (3,):
-                raise ShapeError(
-                    f"nbr_normals[{n}]: expected shape {nbr_depth.shape + (3,)}, got {nbr_normal.shape}"
-                )
+            check_shape(f"nbr_normals[{n}]", nbr_normal, "H W 3", nbr_dims)
         nbr_depth, pad = _pad_for(flag, nbr_depth)
         if nbr_normal is not None:
             nbr_normal, _ = _pad_for(flag, nbr_normal)
@@ -419,17 +403,12 @@ def consistency_confidence(
     """
     Ks = np.asarray(Ks, dtype=np.float64)
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-    if Ks.ndim != 3 or Ks.shape[1:] != (3, 3):
-        raise ShapeError(f"Ks: expected shape (V, 3, 3), got {Ks.shape}")
-    if cam_from_world.shape != (Ks.shape[0], 3, 4):
-        raise ShapeError(
-            f"cam_from_world: expected shape ({Ks.shape[0]}, 3, 4), got {cam_from_world.shape}"
-        )
+    dims = check_shape("Ks", Ks, "V 3 3")
+    check_shape("cam_from_world", cam_from_world, "V 3 4", dims)
     neighbours = np.asarray(neighbours, dtype=np.int64)
+    check_shape("neighbours", neighbours, "k | V k")
     if neighbours.ndim == 2:
         neighbours = neighbours[ref_index]
-    if neighbours.ndim != 1:
-        raise ShapeError(f"neighbours: expected shape (k,) or (V, k), got {neighbours.shape}")
     nbrs = [int(n) for n in neighbours if int(n) != ref_index]
     raw = consistency_score(
         depths[ref_index],

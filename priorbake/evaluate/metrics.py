@@ -19,7 +19,7 @@ import numpy as np
 
 # One threshold for the whole method: the bake's affine fit keeps pixels with C > 0.5.
 from priorbake.bake.align import CONFIDENT
-from priorbake.errors import ShapeError
+from priorbake.checks import Dims, check_array, check_shape
 
 __all__ = [
     "CONFIDENT",
@@ -34,21 +34,6 @@ __all__ = [
 _STEPS = 20
 
 
-def _check_map(
-    name: str, a: np.ndarray, shape: tuple | None = None, channels: int | None = None
-) -> np.ndarray:
-    a = np.asarray(a)
-    rank = 2 if channels is None else 3
-    if a.ndim != rank or (channels is not None and a.shape[-1] != channels):
-        want = "(H, W)" if channels is None else f"(H, W, {channels})"
-        raise ShapeError(f"{name}: expected shape {want}, got {a.shape}")
-    if shape is not None and a.shape[:2] != shape:
-        raise ShapeError(f"{name}: expected (H, W) = {shape}, got {a.shape[:2]}")
-    if not np.issubdtype(a.dtype, np.floating):
-        raise ShapeError(f"{name}: expected a float array, got {a.dtype}")
-    return a
-
-
 def depth_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> dict:
     """AbsRel, RMSE and delta < 1.25 of a depth map where both maps are valid.
 
@@ -59,14 +44,14 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = No
     Returns:
         {abs_rel, rmse, delta_1_25, pixels}; the metrics are NaN when no pixel qualifies.
     """
-    gt = _check_map("gt", gt)
-    pred = _check_map("pred", pred, gt.shape)
+    dims: Dims = {}
+    gt = check_array("gt", gt, "H W", "floating", dims)
+    pred = check_array("pred", pred, "H W", "floating", dims)
     if mask is None:
         mask = np.ones(gt.shape, dtype=bool)
     else:
         mask = np.asarray(mask, dtype=bool)
-        if mask.shape != gt.shape:
-            raise ShapeError(f"mask: expected shape {gt.shape}, got {mask.shape}")
+        check_shape("mask", mask, "H W", dims)
     _, err, sq, ratio = _depth_arrays(pred, gt, mask)
     return {**_depth_stats(err, sq, ratio), "pixels": int(len(err))}
 
@@ -106,8 +91,9 @@ def normal_angular_error(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     Returns:
         (H, W) float64 degrees in [0, 180]; NaN where either is invalid or zero.
     """
-    gt = _check_map("gt", gt, channels=3)
-    pred = _check_map("pred", pred, gt.shape[:2], channels=3)
+    dims: Dims = {}
+    gt = check_array("gt", gt, "H W 3", "floating", dims)
+    pred = check_array("pred", pred, "H W 3", "floating", dims)
     p = pred.astype(np.float64)
     g = gt.astype(np.float64)
     norm = np.linalg.norm(p, axis=-1) * np.linalg.norm(g, axis=-1)
@@ -121,12 +107,10 @@ def _check_pair(
     error: np.ndarray, confidence: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray | None]:
     error = np.asarray(error, dtype=np.float64)
-    if error.ndim != 1:
-        raise ShapeError(f"error: expected shape (P,), got {error.shape}")
+    dims = check_shape("error", error, "P")
     if confidence is not None:
         confidence = np.asarray(confidence, dtype=np.float64)
-        if confidence.shape != error.shape:
-            raise ShapeError(f"confidence: expected shape {error.shape}, got {confidence.shape}")
+        check_shape("confidence", confidence, "P", dims)
     return error, confidence
 
 

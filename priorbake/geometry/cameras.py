@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from priorbake.checks import as_K, as_size, require_float, require_shape
+from priorbake.checks import as_K, as_size, check_dtype, check_shape
 from priorbake.errors import InputError
 
 __all__ = [
@@ -34,8 +34,7 @@ def camera_centers(cam_from_world: np.ndarray) -> np.ndarray:
         (V, 3) float64.
     """
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-    if cam_from_world.ndim != 3 or cam_from_world.shape[1:] != (3, 4):
-        raise ValueError(f"cam_from_world: expected shape (V, 3, 4), got {cam_from_world.shape}")
+    check_shape("cam_from_world", cam_from_world, "V 3 4")
     R = cam_from_world[:, :, :3]
     t = cam_from_world[:, :, 3]
     return -np.einsum("vji,vj->vi", R, t)
@@ -77,8 +76,8 @@ def relative_pose(
     """
     src = np.asarray(src_cam_from_world, dtype=np.float64)
     dst = np.asarray(dst_cam_from_world, dtype=np.float64)
-    require_shape("src_cam_from_world", src, (3, 4))
-    require_shape("dst_cam_from_world", dst, (3, 4))
+    check_shape("src_cam_from_world", src, "3 4")
+    check_shape("dst_cam_from_world", dst, "3 4")
     R = dst[:, :3] @ src[:, :3].T
     return R, dst[:, 3] - R @ src[:, 3]
 
@@ -166,8 +165,8 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         (H, W, 3) float64 points; NaN where depth is NaN.
     """
     depth = np.asarray(depth)
-    require_shape("depth", depth, (None, None))
-    require_float("depth", depth)
+    check_shape("depth", depth, "H W")
+    check_dtype("depth", depth, "floating")
     h, w = depth.shape
     return pixel_rays(K, (w, h)) * depth.astype(np.float64)[..., None]
 
@@ -186,10 +185,10 @@ def project(
         z: (P,) float64 camera-frame depth.
     """
     points_world = np.asarray(points_world, dtype=np.float64)
-    require_shape("points_world", points_world, (None, 3))
+    check_shape("points_world", points_world, "P 3")
     K = as_K(K)
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-    require_shape("cam_from_world", cam_from_world, (3, 4))
+    check_shape("cam_from_world", cam_from_world, "3 4")
     cam = points_world @ cam_from_world[:, :3].T + cam_from_world[:, 3]
     z = cam[:, 2].copy()
     uvw = cam @ K.T

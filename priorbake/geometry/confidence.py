@@ -8,8 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from priorbake.checks import require_float, require_shape
-from priorbake.errors import ShapeError
+from priorbake.checks import check_dtype, check_shape
 
 __all__ = ["normalize_confidence"]
 
@@ -28,14 +27,13 @@ def normalize_confidence(conf: np.ndarray, mask: np.ndarray | None = None) -> np
         (H, W) float32 in [0, 1].
     """
     conf = np.asarray(conf)
-    require_shape("conf", conf, (None, None))
-    require_float("conf", conf)
+    dims = check_shape("conf", conf, "H W")
+    check_dtype("conf", conf, "floating")
     valid = np.isfinite(conf)
     if mask is not None:
         mask = np.asarray(mask)
-        require_shape("mask", mask, conf.shape)
-        if mask.dtype != np.bool_:
-            raise ShapeError(f"mask: expected dtype bool, got {mask.dtype}")
+        check_shape("mask", mask, "H W", dims)
+        check_dtype("mask", mask, "bool")
         valid &= mask
     out = np.zeros(conf.shape, dtype=np.float32)
     if not valid.any():

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from priorbake.checks import require_shape
+from priorbake.checks import check_shape
 from priorbake.errors import InputError
 
 __all__ = ["fit_scale_shift", "robust_fit_scale_shift", "umeyama_sim3"]
@@ -17,13 +17,13 @@ __all__ = ["fit_scale_shift", "robust_fit_scale_shift", "umeyama_sim3"]
 def _paired(x, y, weights=None):
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
-    require_shape("x", x, (None,))
-    require_shape("y", y, (x.shape[0],))
+    dims = check_shape("x", x, "N")
+    check_shape("y", y, "N", dims)
     ok = np.isfinite(x) & np.isfinite(y)
     w = None
     if weights is not None:
         w = np.asarray(weights, dtype=np.float64)
-        require_shape("weights", w, (x.shape[0],))
+        check_shape("weights", w, "N", dims)
         ok &= np.isfinite(w) & (w > 0)
     return x, y, w, ok
 
@@ -164,8 +164,8 @@ def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, n
     """
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
-    require_shape("src", src, (None, 3))
-    require_shape("dst", dst, (src.shape[0], 3))
+    dims = check_shape("src", src, "N 3")
+    check_shape("dst", dst, "N 3", dims)
     n = src.shape[0]
     if n < 3:
         raise InputError(f"Sim(3) fit: need at least 3 corresponding points, got {n}")

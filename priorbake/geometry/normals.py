@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from priorbake.checks import as_K, require_float, require_shape
+from priorbake.checks import as_K, check_dtype, check_shape
 from priorbake.geometry.cameras import pixel_rays, separable_rays
 
 __all__ = ["normals_from_depth", "orient_normals"]
@@ -24,8 +24,8 @@ def orient_normals(normal: np.ndarray, K: np.ndarray) -> np.ndarray:
         (H, W, 3) same dtype as ``normal``; NaN stays NaN.
     """
     normal = np.asarray(normal)
-    require_shape("normal", normal, (None, None, 3))
-    require_float("normal", normal)
+    check_shape("normal", normal, "H W 3")
+    check_dtype("normal", normal, "floating")
     h, w = normal.shape[:2]
     axes = separable_rays(as_K(K), (w, h))
     if axes is None:
@@ -51,8 +51,8 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         (H, W, 3) float32 camera-frame unit normals.
     """
     depth = np.asarray(depth)
-    require_shape("depth", depth, (None, None))
-    require_float("depth", depth)
+    check_shape("depth", depth, "H W")
+    check_dtype("depth", depth, "floating")
     K = as_K(K)
     h, w = depth.shape
     out = np.full((h, w, 3), np.nan, dtype=np.float32)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from priorbake.checks import as_K, as_size, require_float, require_shape
+from priorbake.checks import as_K, as_size, check_dtype, check_shape
 from priorbake.errors import InputError
 
 __all__ = [
@@ -58,7 +58,7 @@ def resize_map(x: np.ndarray, size: tuple[int, int], interpolation: str = "linea
         (h, w) or (h, w, C); float64 input stays float64, other floats become float32.
     """
     x = np.asarray(x)
-    require_shape("x", x, (None, None), (None, None, None))
+    check_shape("x", x, "H W | H W C")
     w, h = as_size("size", size)
     if interpolation == "nearest":
         rows = _nearest_index(x.shape[0], h)
@@ -68,7 +68,7 @@ def resize_map(x: np.ndarray, size: tuple[int, int], interpolation: str = "linea
         raise InputError(
             f"interpolation: expected one of linear, nearest, cubic, area, got {interpolation!r}"
         )
-    require_float("x", x)
+    check_dtype("x", x, "floating")
     if (x.shape[1], x.shape[0]) == (w, h):
         return x.astype(np.float64 if x.dtype == np.float64 else np.float32, copy=True)
     dtype = np.float64 if x.dtype == np.float64 else np.float32
@@ -107,8 +107,8 @@ def resize_depth_edge_aware(
         (h, w) float32.
     """
     depth = np.asarray(depth)
-    require_shape("depth", depth, (None, None))
-    require_float("depth", depth)
+    check_shape("depth", depth, "H W")
+    check_dtype("depth", depth, "floating")
     w, h = as_size("size", size)
     src = depth.astype(np.float32)
     nearest = resize_map(src, (w, h), "nearest")
@@ -143,8 +143,8 @@ def resize_normals(normal: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         interpolated vector vanishes.
     """
     normal = np.asarray(normal)
-    require_shape("normal", normal, (None, None, 3))
-    require_float("normal", normal)
+    check_shape("normal", normal, "H W 3")
+    check_dtype("normal", normal, "floating")
     w, h = as_size("size", size)
     src = normal.astype(np.float32)
     downscale = w < src.shape[1] or h < src.shape[0]
@@ -192,10 +192,10 @@ def sample_bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
         (P,) or (P, C) float64.
     """
     img = np.asarray(img)
-    require_shape("img", img, (None, None), (None, None, None))
-    require_float("img", img)
+    check_shape("img", img, "H W | H W C")
+    check_dtype("img", img, "floating")
     xy = np.asarray(xy, dtype=np.float64)
-    require_shape("xy", xy, (None, 2))
+    check_shape("xy", xy, "P 2")
     h, w = img.shape[:2]
     x, y = xy[:, 0], xy[:, 1]
     with np.errstate(invalid="ignore"):

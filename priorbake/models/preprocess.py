@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from priorbake.checks import as_size, check_array
 from priorbake.errors import ShapeError
 
 __all__ = [
@@ -118,9 +119,7 @@ def plan_input(policy: InputPolicy, onnx_hw: tuple, view_size: tuple[int, int]) 
         onnx_hw: (H, W) of the ONNX input, int where static, else str/None.
         view_size: (w, h) of the view's image.
     """
-    w, h = int(view_size[0]), int(view_size[1])
-    if w < 1 or h < 1:
-        raise ShapeError(f"view size must be positive, got {w}x{h}")
+    w, h = as_size("view_size", view_size)
     hs, ws = _static(onnx_hw[0]), _static(onnx_hw[1])
     m = policy.multiple_of
     fixed = None
@@ -166,11 +165,7 @@ def make_tensor(rgb: np.ndarray, policy: InputPolicy, plan: InputPlan) -> np.nda
         (1, 3, h, w) float32 for ``nchw`` (``(1, h, w, 3)`` for ``nhwc``) at
         ``plan.net_size``.
     """
-    rgb = np.asarray(rgb)
-    if rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ShapeError(f"rgb: expected (H, W, 3), got {rgb.shape}")
-    if rgb.dtype.kind != "f":
-        raise ShapeError(f"rgb: expected float32 in [0, 1], got {rgb.dtype}")
+    rgb = check_array("rgb", rgb, "H W 3", "floating")
     rgb = rgb.astype(np.float32, copy=False)
     nw, nh = plan.net_size
     x0, y0, cw, ch = plan.content

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from priorbake.errors import InputError, ShapeError
+from priorbake.checks import check_shape
+from priorbake.errors import InputError
 from priorbake.scene.colmap import IMAGE_EXTENSIONS, natural_key
 from priorbake.scene.images import image_has_alpha, read_image_size
 from priorbake.scene.types import Scene, View
@@ -40,8 +41,7 @@ def blender_cam_from_world(transform_matrix: np.ndarray) -> np.ndarray:
         (3, 4) float64 ``[R|t]``.
     """
     m = np.asarray(transform_matrix, dtype=np.float64)
-    if m.shape not in ((4, 4), (3, 4)):
-        raise ShapeError(f"transform_matrix: expected shape (4, 4) or (3, 4), got {m.shape}")
+    check_shape("transform_matrix", m, "4 4 | 3 4")
     world_from_cam = np.eye(4)
     world_from_cam[:3, :] = m[:3, :]
     world_from_cam = world_from_cam @ _GL_TO_CV

@@ -21,7 +21,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from priorbake.errors import InputError, ShapeError
+from priorbake.checks import check_shape
+from priorbake.errors import InputError
 from priorbake.scene.colmap import IMAGE_EXTENSIONS, find_mask, natural_key
 from priorbake.scene.images import image_has_alpha, read_image_size
 from priorbake.scene.types import Scene, View
@@ -54,8 +55,7 @@ def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         K (3, 3) float64 with pixel centres at +0.5, cam_from_world (3, 4) float64.
     """
     P = np.asarray(P, dtype=np.float64)
-    if P.shape not in ((3, 4), (4, 4)):
-        raise ShapeError(f"P: expected shape (3, 4) or (4, 4), got {P.shape}")
+    check_shape("P", P, "3 4 | 4 4")
     P = P[:3, :4]
     if np.linalg.det(P[:, :3]) < 0:
         P = -P

@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from priorbake.errors import InputError, ShapeError
+from priorbake.checks import as_K, as_size, check_shape
+from priorbake.errors import InputError
 from priorbake.geometry.resample import scale_intrinsics
 
 __all__ = ["focal2fov", "fov2focal", "pgsr_camera", "pgsr_cameras", "training_size"]
@@ -45,9 +46,7 @@ def training_size(size: tuple[int, int], resolution_scale: float = 1) -> tuple[i
     Returns:
         (w, h) ints.
     """
-    w, h = (int(v) for v in size)
-    if w <= 0 or h <= 0:
-        raise ShapeError(f"size: expected positive (width, height), got {(w, h)}")
+    w, h = as_size("size", size)
     r = resolution_scale
     if r in (1, 2, 4, 8):
         return round(w / r), round(h / r)
@@ -86,12 +85,9 @@ def pgsr_camera(
         dict with R (3, 3) = R^T, T (3,) = t, FoVx, FoVy (radians), width, height
         (training size), image_name, and K (3, 3) at the training size.
     """
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ShapeError(f"K: expected shape (3, 3), got {K.shape}")
+    K = as_K(K)
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-    if cam_from_world.shape != (3, 4):
-        raise ShapeError(f"cam_from_world: expected shape (3, 4), got {cam_from_world.shape}")
+    check_shape("cam_from_world", cam_from_world, "3 4")
     w, h = (int(v) for v in size)
     width, height = training_size((w, h), resolution_scale)
     return {

@@ -5,76 +5,37 @@
 
 Shapes: ``...`` any batch axes (views), H, W image rows and columns; normals
 (..., H, W, 3), depth and confidence (..., H, W). ``priorbake.train.torch_losses``
-has the same functions for torch tensors; both share the checks below.
+has the same functions for torch tensors; both declare their checks with
+``priorbake.checks``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
-
 import numpy as np
 
-from priorbake.errors import ShapeError
+from priorbake.checks import check_arrays
 from priorbake.geometry.normals import normals_from_depth
 from priorbake.train.weights import confidence_exponent
 
-__all__ = ["align_depth", "geometric_loss", "image_edge_weight", "normals_from_depth"]
+__all__ = [
+    "LOSS_MAPS",
+    "align_depth",
+    "geometric_loss",
+    "image_edge_weight",
+    "normals_from_depth",
+]
 
-
-def _fmt(shape) -> str:
-    return str(tuple(int(s) for s in shape))
-
-
-def check_maps(
-    arrays: dict[str, Any],
-    is_float: Callable[[Any], bool],
-    is_bool: Callable[[Any], bool],
-    *,
-    normals: tuple[str, ...] = (),
-    scalars: tuple[str, ...] = (),
-    masks: tuple[str, ...] = (),
-    rgb: tuple[str, ...] = (),
-) -> tuple[int, ...]:
-    """Check that maps agree on (..., H, W) and have the right dtypes.
-
-    ``arrays`` maps argument names to arrays (None entries are skipped);
-    normals and ``rgb`` images are (..., H, W, 3), scalars and masks
-    (..., H, W). The first non-None entry fixes (..., H, W). Returns it.
-    """
-    base: tuple[int, ...] | None = None
-    for name, a in arrays.items():
-        if a is None:
-            continue
-        shape = tuple(int(s) for s in a.shape)
-        three = name in normals or name in rgb
-        if three:
-            if len(shape) < 3 or shape[-1] != 3:
-                raise ShapeError(f"{name}: expected shape (..., H, W, 3), got {_fmt(shape)}")
-            own = shape[:-1]
-        else:
-            if len(shape) < 2:
-                raise ShapeError(f"{name}: expected shape (..., H, W), got {_fmt(shape)}")
-            own = shape
-        if base is None:
-            base = own
-        elif own != base:
-            expected = base + (3,) if three else base
-            raise ShapeError(f"{name}: expected shape {_fmt(expected)}, got {_fmt(shape)}")
-        if name in masks:
-            if not is_bool(a):
-                raise ShapeError(f"{name}: expected dtype bool, got {a.dtype}")
-        elif not is_float(a):
-            raise ShapeError(f"{name}: expected a floating dtype, got {a.dtype}")
-    return base if base is not None else ()
-
-
-def _np_float(a) -> bool:
-    return np.issubdtype(a.dtype, np.floating)
-
-
-def _np_bool(a) -> bool:
-    return a.dtype == np.bool_
+#: The maps of :func:`geometric_loss` in checking order: (argument, shape, dtype).
+LOSS_MAPS = (
+    ("rendered_normal", "... H W 3", "floating"),
+    ("depth_normal", "... H W 3", "floating"),
+    ("rendered_depth", "... H W", "floating"),
+    ("prior_normal", "... H W 3", "floating"),
+    ("prior_depth", "... H W", "floating"),
+    ("confidence", "... H W", "floating"),
+    ("image", "... H W 3", "floating"),
+    ("mask", "... H W", "bool"),
+)
 
 
 def align_depth(
@@ -99,11 +60,12 @@ def align_depth(
     prior = np.asarray(prior)
     rendered = np.asarray(rendered)
     mask = np.asarray(mask)
-    check_maps(
-        {"prior": prior, "rendered": rendered, "mask": mask},
-        _np_float,
-        _np_bool,
-        masks=("mask",),
+    check_arrays(
+        {
+            "prior": (prior, "... H W", "floating"),
+            "rendered": (rendered, "... H W", "floating"),
+            "mask": (mask, "... H W", "bool"),
+        }
     )
     dtype = np.result_type(prior.dtype, rendered.dtype, np.float32)
     p = prior.astype(np.float64)
@@ -140,7 +102,7 @@ def image_edge_weight(image: np.ndarray, power: float = 4.0) -> np.ndarray:
         (..., H, W) float in [0, 1], same float precision as ``image`` (at least float32).
     """
     image = np.asarray(image)
-    check_maps({"image": image}, _np_float, _np_bool, rgb=("image",))
+    check_arrays({"image": (image, "... H W 3", "floating")})
     img = image.astype(np.result_type(image.dtype, np.float32), copy=False)
     gx = np.abs(img[..., 1:-1, 2:, :] - img[..., 1:-1, :-2, :]).mean(axis=-1)
     gy = np.abs(img[..., :-2, 1:-1, :] - img[..., 2:, 1:-1, :]).mean(axis=-1)
@@ -209,14 +171,7 @@ def geometric_loss(
         "image": None if image is None else np.asarray(image),
         "mask": None if mask is None else np.asarray(mask),
     }
-    check_maps(
-        maps,
-        _np_float,
-        _np_bool,
-        normals=("rendered_normal", "depth_normal", "prior_normal"),
-        masks=("mask",),
-        rgb=("image",),
-    )
+    check_arrays({name: (maps[name], spec, dtype) for name, spec, dtype in LOSS_MAPS})
     exponent = confidence_exponent(iteration, start, period, end)
     if exponent is None:
         return 0.0

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import torch
 
-from priorbake.errors import ShapeError
-from priorbake.train.losses import check_maps
+from priorbake.checks import check_arrays, check_shape, expected
+from priorbake.train.losses import LOSS_MAPS
 from priorbake.train.weights import confidence_exponent
 
 __all__ = [
@@ -24,18 +24,10 @@ __all__ = [
 ]
 
 
-def _t_float(a) -> bool:
-    return isinstance(a, torch.Tensor) and a.is_floating_point()
-
-
-def _t_bool(a) -> bool:
-    return isinstance(a, torch.Tensor) and a.dtype == torch.bool
-
-
 def _require_tensors(arrays: dict) -> None:
     for name, a in arrays.items():
         if a is not None and not isinstance(a, torch.Tensor):
-            raise ShapeError(f"{name}: expected a torch.Tensor, got {type(a).__name__}")
+            raise expected(name, "a torch.Tensor", type(a).__name__)
 
 
 def _weight(conf: torch.Tensor, exponent: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -60,7 +52,7 @@ def confidence_weight(
         (..., H, W) tensor, dtype and device of ``conf``.
     """
     _require_tensors({"conf": conf})
-    check_maps({"conf": conf}, _t_float, _t_bool)
+    check_arrays({"conf": (conf, "... H W", "floating")})
     exponent = confidence_exponent(iteration, start, period, end)
     if exponent is None:
         return torch.zeros_like(conf)
@@ -87,7 +79,13 @@ def align_depth(
     """
     arrays = {"prior": prior, "rendered": rendered, "mask": mask}
     _require_tensors(arrays)
-    check_maps(arrays, _t_float, _t_bool, masks=("mask",))
+    check_arrays(
+        {
+            "prior": (prior, "... H W", "floating"),
+            "rendered": (rendered, "... H W", "floating"),
+            "mask": (mask, "... H W", "bool"),
+        }
+    )
     dtype = torch.promote_types(prior.dtype, rendered.dtype)
     p = prior.to(dtype)
     r = rendered.to(dtype)
@@ -122,10 +120,8 @@ def normals_from_depth(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         ``depth``; NaN on the border and where a neighbour is invalid.
     """
     _require_tensors({"depth": depth, "K": K})
-    check_maps({"depth": depth}, _t_float, _t_bool)
-    if K.shape[-2:] != (3, 3) or (K.ndim > 2 and tuple(K.shape[:-2]) != tuple(depth.shape[:-2])):
-        expected = "(3, 3) or " + str(tuple(depth.shape[:-2]) + (3, 3))
-        raise ShapeError(f"K: expected shape {expected}, got {tuple(K.shape)}")
+    dims = check_arrays({"depth": (depth, "... H W", "floating")})
+    check_shape("K", K, "3 3 | ... 3 3", dims)
     dtype, device = depth.dtype, depth.device
     h, w = depth.shape[-2:]
     K_inv = torch.linalg.inv(K.to(device=device, dtype=torch.float64)).to(dtype)
@@ -175,7 +171,7 @@ def image_edge_weight(image: torch.Tensor, power: float = 4.0) -> torch.Tensor:
         (..., H, W) tensor, no gradient.
     """
     _require_tensors({"image": image})
-    check_maps({"image": image}, _t_float, _t_bool, rgb=("image",))
+    check_arrays({"image": (image, "... H W 3", "floating")})
     with torch.no_grad():
         gx = (image[..., 1:-1, 2:, :] - image[..., 1:-1, :-2, :]).abs().mean(dim=-1)
         gy = (image[..., :-2, 1:-1, :] - image[..., 2:, 1:-1, :]).abs().mean(dim=-1)
@@ -233,14 +229,7 @@ def geometric_loss(
         "mask": mask,
     }
     _require_tensors(maps)
-    check_maps(
-        maps,
-        _t_float,
-        _t_bool,
-        normals=("rendered_normal", "depth_normal", "prior_normal"),
-        masks=("mask",),
-        rgb=("image",),
-    )
+    check_arrays({name: (maps[name], spec, dtype) for name, spec, dtype in LOSS_MAPS})
     exponent = confidence_exponent(iteration, start, period, end)
     zero = torch.zeros((), dtype=rendered_depth.dtype, device=rendered_depth.device)
     if exponent is None:

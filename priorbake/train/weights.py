@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from priorbake.errors import ShapeError
+from priorbake.checks import check_dtype, check_shape, expected
 
 __all__ = ["confidence_exponent", "confidence_weight"]
 
@@ -20,7 +20,7 @@ def confidence_exponent(
     Priors are off before ``start`` and, when ``end`` is given, after ``end``.
     """
     if period <= 0:
-        raise ShapeError(f"period: expected a positive number of iterations, got {period}")
+        raise expected("period", "a positive number of iterations", period)
     if iteration < start or (end is not None and iteration > end):
         return None
     return (iteration - start) / period
@@ -48,10 +48,8 @@ def confidence_weight(
         (..., H, W) float32 (float64 for float64 input).
     """
     conf = np.asarray(conf)
-    if conf.ndim < 2:
-        raise ShapeError(f"conf: expected shape (..., H, W), got {conf.shape}")
-    if not np.issubdtype(conf.dtype, np.floating):
-        raise ShapeError(f"conf: expected a floating dtype, got {conf.dtype}")
+    check_shape("conf", conf, "... H W")
+    check_dtype("conf", conf, "floating")
     dtype = np.float64 if conf.dtype == np.float64 else np.float32
     exponent = confidence_exponent(iteration, start, period, end)
     if exponent is None:

@@ -65,7 +65,7 @@ def test_depth_metrics_perfect_and_scaled():
 def test_depth_metrics_shape_errors():
     from priorbake.errors import ShapeError
 
-    with pytest.raises(ShapeError, match=r"^pred: expected \(H, W\) = \(6, 8\), got \(6, 7\)$"):
+    with pytest.raises(ShapeError, match=r"^pred: expected shape \(6, 8\), got \(6, 7\)$"):
         depth_metrics(np.ones((6, 7), np.float32), np.ones((6, 8), np.float32))
     with pytest.raises(ShapeError, match=r"^gt: expected shape \(H, W\), got \(6, 8, 1\)$"):
         depth_metrics(np.ones((6, 8), np.float32), np.ones((6, 8, 1), np.float32))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from priorbake.errors import InputError, ShapeError
-from priorbake.geometry.cameras import backproject, pixel_rays, project
+from priorbake.geometry.cameras import backproject, camera_centers, pixel_rays, project
 from priorbake.geometry.confidence import normalize_confidence
 from priorbake.geometry.fitting import fit_scale_shift, robust_fit_scale_shift, umeyama_sim3
 from priorbake.geometry.normals import normals_from_depth, orient_normals
@@ -256,10 +256,15 @@ def test_sample_bilinear_matches_hand_values():
 def test_shape_checks_name_the_argument():
     with pytest.raises(ShapeError, match=r"K: expected shape \(3, 3\), got \(3, 4\)"):
         pixel_rays(np.eye(3, 4), (4, 4))
-    with pytest.raises(ShapeError, match=r"depth: expected shape \(\?, \?\), got \(2, 2, 1\)"):
+    with pytest.raises(ShapeError, match=r"depth: expected shape \(H, W\), got \(2, 2, 1\)"):
         backproject(np.ones((2, 2, 1)), K)
     with pytest.raises(ShapeError, match="depth: expected a floating dtype, got int64"):
         normals_from_depth(np.ones((4, 4), dtype=np.int64), K)
+    # camera_centers raises ShapeError like its siblings (it raised a bare ValueError).
+    with pytest.raises(
+        ShapeError, match=r"cam_from_world: expected shape \(V, 3, 4\), got \(4, 4\)"
+    ):
+        camera_centers(np.eye(4))
 
 
 def test_look_at_points_the_optical_axis_and_keeps_up_up():

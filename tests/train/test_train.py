@@ -188,7 +188,7 @@ def test_loss_shape_and_dtype_errors_name_the_argument():
     assert str(err.value) == "prior_depth: expected shape (2, 4, 5), got (4, 5)"
     with pytest.raises(ShapeError) as err:
         tr.geometric_loss(n, n[..., :2], d, n, d, None, 4000)
-    assert str(err.value) == "depth_normal: expected shape (..., H, W, 3), got (2, 4, 5, 2)"
+    assert str(err.value) == "depth_normal: expected shape (2, 4, 5, 3), got (2, 4, 5, 2)"
     with pytest.raises(ShapeError) as err:
         tr.geometric_loss(n, n, d, n[:1], d, None, 4000)
     assert str(err.value) == "prior_normal: expected shape (2, 4, 5, 3), got (1, 4, 5, 3)"

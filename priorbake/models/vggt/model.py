@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from priorbake.checks import check_shape
 from priorbake.errors import InputError, ShapeError
 from priorbake.models.base import Batch, BatchResult, PriorModel, ViewPrediction
 from priorbake.models.onnx import OnnxModel, TensorSpec, check_contract, open_session, weights_info
@@ -86,8 +87,7 @@ def quat_to_rotation(quat: np.ndarray) -> np.ndarray:
         (..., 3, 3) float64.
     """
     q = np.asarray(quat, dtype=np.float64)
-    if q.shape[-1:] != (4,):
-        raise ShapeError(f"quat: expected shape (..., 4), got {q.shape}")
+    check_shape("quat", q, "... 4")
     x, y, z, w = np.moveaxis(q, -1, 0)
     two_s = 2.0 / np.sum(q * q, axis=-1)
     rot = np.stack(
@@ -117,8 +117,7 @@ def decode_pose_enc(pose_enc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         centre ``-R^T t``), and fov (S, 2) float64 (fov_h, fov_w) of the input frame.
     """
     p = np.asarray(pose_enc, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 9:
-        raise ShapeError(f"pose_enc: expected shape (S, 9), got {p.shape}")
+    check_shape("pose_enc", p, "S 9")
     rot = quat_to_rotation(p[:, 3:7])
     return np.concatenate([rot, p[:, :3, None]], axis=2), p[:, 7:9].copy()
 

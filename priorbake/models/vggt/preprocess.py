@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from priorbake.errors import ShapeError
+from priorbake.checks import as_size, check_array, expected
 
 __all__ = [
     "PATCH",
@@ -59,13 +59,6 @@ def _scaled_side(side: int, other: int) -> int:
     return max(PATCH, round(side * (VGGT_SIZE / other) / PATCH) * PATCH)
 
 
-def _as_size(size) -> tuple[int, int]:
-    w, h = (int(s) for s in size)
-    if w < 1 or h < 1:
-        raise ShapeError(f"size: expected (width, height) >= 1, got {tuple(size)}")
-    return w, h
-
-
 def pad_geometry(size: tuple[int, int]) -> tuple[int, int, int, int]:
     """Where a view goes in the 518 x 518 "pad" input.
 
@@ -77,7 +70,7 @@ def pad_geometry(size: tuple[int, int]) -> tuple[int, int, int, int]:
         row offset_y (centred; an odd remainder puts the extra pad row/column
         at the bottom/right, as VGGT does).
     """
-    w, h = _as_size(size)
+    w, h = as_size("size", size)
     if w >= h:
         rw, rh = VGGT_SIZE, _scaled_side(h, w)
     else:
@@ -97,7 +90,7 @@ def crop_geometry(size: tuple[int, int]) -> tuple[int, int, int]:
         min(resized_h, 518); crop_top = 0 unless the view is cropped, which
         never happens to a view wider than tall).
     """
-    w, h = _as_size(size)
+    w, h = as_size("size", size)
     rh = _scaled_side(h, w)
     if rh <= VGGT_SIZE:
         return rh, 0, rh
@@ -138,23 +131,21 @@ class Placement:
 
 def _pad_placement(size: tuple[int, int]) -> Placement:
     rw, rh, ox, oy = pad_geometry(size)
-    return Placement(_as_size(size), (rw, rh), ox, oy, (VGGT_SIZE, VGGT_SIZE))
+    return Placement(as_size("size", size), (rw, rh), ox, oy, (VGGT_SIZE, VGGT_SIZE))
 
 
 def _crop_placement(size: tuple[int, int], frame_h: int | None = None) -> Placement:
     rh, top, fh = crop_geometry(size)
     frame_h = fh if frame_h is None else frame_h
     return Placement(
-        _as_size(size), (VGGT_SIZE, rh), 0, (frame_h - fh) // 2 - top, (VGGT_SIZE, frame_h)
+        as_size("size", size), (VGGT_SIZE, rh), 0, (frame_h - fh) // 2 - top, (VGGT_SIZE, frame_h)
     )
 
 
 def _check_rgb(rgb: np.ndarray) -> np.ndarray:
-    rgb = np.asarray(rgb)
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1:
-        raise ShapeError(f"rgb: expected shape (H, W, 3), got {rgb.shape}")
-    if rgb.dtype.kind != "f":
-        raise ShapeError(f"rgb: expected float RGB in [0, 1], got dtype {rgb.dtype}")
+    rgb = check_array("rgb", rgb, "H W 3", "floating")
+    if rgb.size == 0:
+        raise expected("rgb", "at least one pixel", rgb.shape)
     return rgb.astype(np.float32, copy=False)
 
 
@@ -222,7 +213,7 @@ def place_batch(rgbs: list[np.ndarray], mode: str) -> tuple[np.ndarray, list[Pla
     if mode not in PREPROCESS_MODES:
         raise ValueError(f"mode: expected one of {PREPROCESS_MODES}, got {mode!r}")
     if not rgbs:
-        raise ShapeError("rgbs: expected at least one view, got none")
+        raise expected("rgbs", "at least one view", "none")
     rgbs = [_check_rgb(r) for r in rgbs]
     sizes = [(r.shape[1], r.shape[0]) for r in rgbs]
     if mode == "pad":
@@ -265,9 +256,7 @@ def unplace(values: np.ndarray, placement: Placement, fill: float = np.nan) -> n
     Returns:
         (h, w) float32 at the view's size.
     """
-    values = np.asarray(values)
-    if values.ndim != 2:
-        raise ShapeError(f"values: expected shape (H, W), got {values.shape}")
+    values = check_array("values", values, "H W")
     h_out, w_out = values.shape
     fw, fh = placement.frame
     sx, sy = w_out / fw, h_out / fh
