@@ -33,7 +33,7 @@ from priorbake.cache.writer import CacheWriter, PriorWriter
 from priorbake.errors import InputError
 from priorbake.geometry.confidence import normalize_confidence
 from priorbake.geometry.resample import scale_intrinsics
-from priorbake.models.base import Batch, BatchResult, PriorModel
+from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel
 from priorbake.scene.images import LoadedImage, load_image
 from priorbake.scene.types import Scene, View
 
@@ -91,7 +91,7 @@ def scale_scene(scene: Scene, scale: float) -> Scene:
 def prior_attrs(model: PriorModel) -> dict:
     """The prior group's attributes before any view is written."""
     base = model.attrs()
-    kind = model.depth_kind
+    kind = DepthKind(model.depth_kind)
     return {
         "model": base["model"],
         "kind": model.kind,
@@ -101,9 +101,9 @@ def prior_attrs(model: PriorModel) -> dict:
         "options": base.get("options", {}),
         "outputs": base.get("outputs", {}),
         "depth": {
-            "kind": kind,
-            "units": "scene" if kind == "scene" else "model",
-            "aligned": "native" if kind == "scene" else "none",
+            "kind": kind.value,
+            "units": "scene" if kind is DepthKind.SCENE else "model",
+            "aligned": "native" if kind is DepthKind.SCENE else "none",
         },
         "normal": {"frame": "opencv_camera", "source": "none"},
         "confidence": {"normalization": "minmax" if model.has_confidence else "none"},
@@ -345,7 +345,7 @@ def _bake(
         prior = cache.prior(
             group_name,
             prior_attrs(model),
-            has_depth=model.depth_kind != "none",
+            has_depth=model.depth_kind != DepthKind.NONE,
             has_confidence=model.has_confidence,
             force=force,
         )
@@ -359,7 +359,7 @@ def _bake(
         if on_start is not None:
             on_start(to_write, summary.skipped)
         writer = _Writer(scene, model, prior, summary, progress)
-        if model.depth_kind not in ("scene", "none") and any(
+        if model.depth_kind not in (DepthKind.SCENE, DepthKind.NONE) and any(
             set(b.run) - set(b.write) for b in batches
         ):
             writer.seams = _ContextCheck(batches)
@@ -427,7 +427,7 @@ def _finish_attrs(
     for key, count in summary.methods.items():
         methods[key] = methods.get(key, 0) + count
     depth = dict(attrs["depth"])
-    if model.depth_kind not in ("scene", "none"):
+    if model.depth_kind not in (DepthKind.SCENE, DepthKind.NONE):
         aligned = [m for m in methods if m in ("sparse", "sim3") and methods[m]]
         unaligned = methods.get("none", 0)
         if aligned and not unaligned:
@@ -440,7 +440,7 @@ def _finish_attrs(
         if unaligned:
             sim = (
                 ", no predicted cameras"
-                if model.depth_kind != "relative"
+                if model.depth_kind != DepthKind.RELATIVE
                 else ", no usable similarity"
             )
             depth["note"] = f"{unaligned} views " + _NOTE_UNALIGNED.format(sim=sim)
@@ -448,7 +448,7 @@ def _finish_attrs(
             depth.pop("note", None)
         depth["alignment"] = {
             "views": methods,
-            "space": "inverse_depth" if model.depth_kind == "disparity" else "depth",
+            "space": "inverse_depth" if model.depth_kind == DepthKind.DISPARITY else "depth",
             "rmse_units": "scene",
         }
     update = {}

@@ -35,6 +35,7 @@ from priorbake.evaluate.metrics import (
     sparsification,
 )
 from priorbake.geometry.fitting import fit_scale_shift
+from priorbake.models.base import DepthKind
 
 __all__ = [
     "CONFIDENT",
@@ -184,7 +185,11 @@ def _fit_to_gt(
     if ok.sum() < 2:
         return None
     x = depth_model[ok].astype(np.float64)
-    target = 1.0 / gt[ok].astype(np.float64) if kind == "disparity" else gt[ok].astype(np.float64)
+    target = (
+        1.0 / gt[ok].astype(np.float64)
+        if kind == DepthKind.DISPARITY
+        else gt[ok].astype(np.float64)
+    )
     try:
         scale, shift = fit_scale_shift(x, target)
     except InputError:

@@ -10,22 +10,39 @@ depth, confidence normalisation and writing are the bake loop's job
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any, Generic, Self, TypeVar
 
 import numpy as np
 
 from priorbake.scene.images import LoadedImage
 from priorbake.scene.types import Scene
 
-__all__ = ["DEPTH_KINDS", "Batch", "BatchResult", "PriorModel", "ViewPrediction"]
+__all__ = ["Batch", "BatchResult", "DepthKind", "PriorModel", "StateT", "ViewPrediction"]
 
-#: What ``ViewPrediction.depth_model`` holds.
-#: ``disparity``: affine-invariant inverse depth (Depth-Anything relative);
-#: ``relative``: depth up to scale and shift (VGGT, per forward pass);
-#: ``metric``: metric depth (Depth-Anything metric), still aligned when sparse points exist;
-#: ``scene``: already in scene units (plane sweep), never re-aligned;
-#: ``none``: the model predicts no depth (StableNormal).
-DEPTH_KINDS = ("disparity", "relative", "metric", "scene", "none")
+
+class DepthKind(StrEnum):
+    """What ``ViewPrediction.depth_model`` holds; the value is what the cache stores.
+
+    Model specs name their depth outputs ``disparity``, ``relative_depth`` and
+    ``metric_depth`` (``priorbake.models.spec.model.DEPTH_OUTPUT_KINDS`` maps them here).
+    """
+
+    #: Affine-invariant inverse depth (Depth-Anything relative).
+    DISPARITY = "disparity"
+    #: Depth up to scale and shift (VGGT, per forward pass).
+    RELATIVE = "relative"
+    #: Metric depth (Depth-Anything metric), still aligned when sparse points exist.
+    METRIC = "metric"
+    #: Already in scene units (plane sweep), never re-aligned.
+    SCENE = "scene"
+    #: The model predicts no depth (StableNormal).
+    NONE = "none"
+
+
+#: The type of a model's own state between :meth:`PriorModel.run` and :meth:`PriorModel.finish`.
+StateT = TypeVar("StateT")
 
 
 @dataclass
@@ -61,7 +78,7 @@ class Batch:
 
 
 @dataclass
-class BatchResult:
+class BatchResult(Generic[StateT]):
     """What one forward pass returns.
 
     Attributes:
@@ -70,21 +87,24 @@ class BatchResult:
             per view index (VGGT's ``pose_enc``), or None. The bake loop uses
             them for a per-pass similarity to the scene's cameras.
         seconds_in_model: time spent inside ``session.run`` for this pass.
+        state: the model's own record of the pass (a dataclass the model
+            defines): what :meth:`PriorModel.run` hands :meth:`PriorModel.finish`,
+            and what ``finish`` reports back; the bake loop never reads it.
     """
 
     predictions: dict[int, ViewPrediction]
     cam_from_world: dict[int, np.ndarray] | None = None
     seconds_in_model: float = 0.0
-    extras: dict = field(default_factory=dict)
+    state: StateT | None = None
 
 
-class PriorModel(ABC):
+class PriorModel(ABC, Generic[StateT]):
     """A prior model as the bake loop sees it.
 
     Attributes set by subclasses:
         name: the prior group name in the cache (``"vggt"``).
         kind: ``"multiview"`` or ``"monocular"``.
-        depth_kind: one of :data:`DEPTH_KINDS`.
+        depth_kind: a :class:`DepthKind`.
         has_confidence: the model returns ``confidence_raw``.
         allows_nan: NaN marks pixels without a value (plane sweep); otherwise
             any NaN or Inf in a prediction fails that view.
@@ -92,14 +112,14 @@ class PriorModel(ABC):
 
     name: str
     kind: str
-    depth_kind: str
+    depth_kind: DepthKind
     #: Whether the model gives a raw confidence map (creates the confidence arrays).
     has_confidence: bool = False
     #: Whether NaN in a prediction means "no value here" rather than a failed view.
     allows_nan: bool = False
 
     @abstractmethod
-    def attrs(self) -> dict:
+    def attrs(self) -> dict[str, Any]:
         """Provenance for ``priorbake_prior``: ``model``, ``weights`` ({file, sha256,
         bytes} or None), ``runtime``, ``preprocess``, ``options``, ``outputs``.
 
@@ -110,7 +130,7 @@ class PriorModel(ABC):
         """Forward passes over the scene; default: one view per pass."""
         return [Batch(run=[i], write=[i]) for i in range(len(scene.views))]
 
-    def prepare(self, scene: Scene, batch: Batch, images: dict[int, LoadedImage]):
+    def prepare(self, scene: Scene, batch: Batch, images: dict[int, LoadedImage]) -> Any:
         """Pre-process a pass's images; the bake loop calls it in its decode threads.
 
         Whatever it returns is what :meth:`run` gets as ``images``; the default
@@ -119,14 +139,22 @@ class PriorModel(ABC):
         return images
 
     @abstractmethod
-    def run(self, scene: Scene, batch: Batch, images: dict[int, LoadedImage]) -> BatchResult:
+    def run(self, scene: Scene, batch: Batch, images: Any) -> BatchResult[StateT]:
         """Run one pass; ``images`` holds every index of ``batch.run`` (as
         :meth:`prepare` returned them, or decoded images when called directly)."""
 
-    def finish(self, scene: Scene, batch: Batch, result: BatchResult) -> BatchResult:
+    def finish(
+        self, scene: Scene, batch: Batch, result: BatchResult[StateT]
+    ) -> BatchResult[StateT]:
         """Post-process a pass's raw outputs into predictions; the bake loop calls it
         in its writer thread, off the model's path. The default returns ``result``."""
         return result
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release the session."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

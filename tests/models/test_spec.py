@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from priorbake.bake.pipeline import prior_attrs
 from priorbake.errors import InputError
 from priorbake.geometry.cameras import pixel_rays
-from priorbake.models.base import Batch
+from priorbake.models.base import Batch, DepthKind
 from priorbake.models.preprocess import InputPolicy, plan_input
 from priorbake.models.spec.model import (
     SpecModel,
@@ -389,6 +390,10 @@ scale = 0.5
     )
     model = SpecModel.load(spec, path, "cpu")
     assert (model.name, model.depth_kind) == ("user-model", depth_kind)
+    assert model.depth_kind is DepthKind(depth_kind)
+    # The cache stores the plain string, as before DepthKind existed.
+    stored = prior_attrs(model)["depth"]["kind"]
+    assert type(stored) is str and stored == depth_kind
     rgb = np.random.default_rng(1).random((28, 42, 3), dtype=np.float32)
     pred = model.predict(rgb, _K(42, 28))
     np.testing.assert_allclose(pred.depth_model, 0.5 * (4.0 * rgb[..., 2] + 1.0), rtol=1e-6)

@@ -443,7 +443,7 @@ def test_run_returns_the_decoded_cameras(tmp_path):
     result = run_all(model, make_scene([SQUARE] * 3), {i: LoadedImage(rgb) for i in range(3)})
     for i in range(3):
         np.testing.assert_allclose(result.cam_from_world[i], cams[i], atol=1e-6)  # float32 output
-        np.testing.assert_allclose(result.extras["fov"][i], [1.0, 1.2], atol=1e-6)
+        np.testing.assert_allclose(result.state.fov[i], [1.0, 1.2], atol=1e-6)
 
 
 # --------------------------------------------------------------------------- contract and attributes
@@ -566,7 +566,7 @@ def test_nan_in_one_view_fails_that_view_only(tmp_path):
     result = run_all(
         model, scene, {0: LoadedImage(good), 1: LoadedImage(bad), 2: LoadedImage(good)}
     )
-    assert result.extras["nonfinite"] == [1]
+    assert result.state.nonfinite == [1]
     assert np.isnan(result.predictions[1].depth_model).all()
     with pytest.raises(ViewFailed):
         check_prediction(result.predictions[1], (64, 48), allows_nan=model.allows_nan)

@@ -43,7 +43,7 @@ import numpy as np
 from priorbake.errors import InputError
 from priorbake.geometry.cameras import camera_centers, relative_pose, view_neighbours
 from priorbake.geometry.resample import resize_map, scale_intrinsics
-from priorbake.models.base import Batch, BatchResult, PriorModel, ViewPrediction
+from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel, ViewPrediction
 from priorbake.models.planesweep.cost import (
     _band_winner,
     _coarse_size,
@@ -194,7 +194,7 @@ class PlaneSweepModel(PriorModel):
 
     name = "planesweep"
     kind = "multiview"
-    depth_kind = "scene"
+    depth_kind = DepthKind.SCENE
     has_confidence = True
     allows_nan = True
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -22,7 +22,7 @@ import numpy as np
 
 from priorbake.errors import InputError
 from priorbake.geometry.normals import orient_normals
-from priorbake.models.base import Batch, BatchResult, PriorModel, ViewPrediction
+from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel, ViewPrediction
 from priorbake.models.onnx import (
     OnnxModel,
     TensorSpec,
@@ -45,27 +45,24 @@ from priorbake.scene.images import LoadedImage
 from priorbake.scene.types import Scene
 
 __all__ = [
-    "ACTIVATIONS",
     "DEPTH_OUTPUT_KINDS",
     "FRAMES",
     "ModelSpec",
     "OutputSpec",
     "SpecModel",
+    "SpecPass",
     "builtin_specs",
     "frame_to_opencv",
     "load_spec",
     "parse_spec",
 ]
 
-#: Output kind -> the ``depth_kind`` it gives the bake loop.
+#: A spec's depth output kind -> the :class:`DepthKind` it gives the bake loop.
 DEPTH_OUTPUT_KINDS = {
-    "disparity": "disparity",
-    "relative_depth": "relative",
-    "metric_depth": "metric",
+    "disparity": DepthKind.DISPARITY,
+    "relative_depth": DepthKind.RELATIVE,
+    "metric_depth": DepthKind.METRIC,
 }
-
-#: Confidence activations: raw model output -> confidence_raw.
-ACTIVATIONS = ("none", "exp", "sigmoid", "1+exp")
 
 _ALIASES = {"opencv": "x_right_y_down_z_forward", "opengl": "x_right_y_up_z_viewer"}
 _AXIS_SIGN = {"right": 1.0, "left": -1.0, "down": 1.0, "up": -1.0, "forward": 1.0, "viewer": -1.0}
@@ -138,11 +135,11 @@ class ModelSpec:
     sha256: str
 
     @property
-    def depth_kind(self) -> str:
+    def depth_kind(self) -> DepthKind:
         for out in self.outputs:
             if out.role == "depth":
                 return DEPTH_OUTPUT_KINDS[out.kind]
-        return "none"
+        return DepthKind.NONE
 
     def output(self, role: str) -> OutputSpec | None:
         return next((o for o in self.outputs if o.role == role), None)
@@ -324,7 +321,18 @@ def _activate(x: np.ndarray, activation: str) -> np.ndarray:
     return x
 
 
-class SpecModel(PriorModel):
+@dataclass
+class SpecPass:
+    """A spec model's record of one pass (``BatchResult.state``): what ``run`` hands ``finish``.
+
+    ``outputs``: view index -> (the session's raw outputs, the view's input plan);
+    ``finish`` consumes it (leaves it empty).
+    """
+
+    outputs: dict[int, tuple[dict[str, np.ndarray], InputPlan]] = field(default_factory=dict)
+
+
+class SpecModel(PriorModel[SpecPass]):
     """A single-view ONNX model run from a :class:`ModelSpec`, one view per pass.
 
     Attributes:
@@ -469,24 +477,34 @@ class SpecModel(PriorModel):
     # The bake loop calls prepare in its decode threads and finish in its
     # writer thread, so that only session.run stays on the model's path.
 
-    def prepare(self, scene: Scene, batch: Batch, images: dict[int, LoadedImage]) -> dict:
+    def prepare(
+        self, scene: Scene, batch: Batch, images: dict[int, LoadedImage]
+    ) -> dict[int, tuple[np.ndarray, InputPlan]]:
         return {i: self._tensor(images[i].rgb) for i in batch.run}
 
-    def run(self, scene: Scene, batch: Batch, images: dict) -> BatchResult:
+    def run(
+        self,
+        scene: Scene,
+        batch: Batch,
+        images: dict[int, tuple[np.ndarray, InputPlan]] | dict[int, LoadedImage],
+    ) -> BatchResult[SpecPass]:
         before = self.session.seconds_in_run
-        raw = {}
+        state = SpecPass()
         for i in batch.run:
             item = images[i]
             tensor, plan = item if isinstance(item, tuple) else self._tensor(item.rgb)
-            raw[i] = (self._infer(tensor), plan)
+            state.outputs[i] = (self._infer(tensor), plan)
         return BatchResult(
-            predictions={},
-            seconds_in_model=self.session.seconds_in_run - before,
-            extras={"raw": raw},
+            predictions={}, seconds_in_model=self.session.seconds_in_run - before, state=state
         )
 
-    def finish(self, scene: Scene, batch: Batch, result: BatchResult) -> BatchResult:
-        for i, (raw, plan) in result.extras.pop("raw", {}).items():
+    def finish(
+        self, scene: Scene, batch: Batch, result: BatchResult[SpecPass]
+    ) -> BatchResult[SpecPass]:
+        if result.state is None:
+            return result
+        outputs, result.state.outputs = result.state.outputs, {}
+        for i, (raw, plan) in outputs.items():
             view = scene.views[i]
             result.predictions[i] = self._prediction(raw, plan, view.K, view.size)
         return result

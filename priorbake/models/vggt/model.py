@@ -15,14 +15,15 @@ camera centres to the scene's.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from priorbake.checks import check_shape
 from priorbake.errors import InputError, ShapeError
-from priorbake.models.base import Batch, BatchResult, PriorModel, ViewPrediction
+from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel, ViewPrediction
 from priorbake.models.onnx import OnnxModel, TensorSpec, check_contract, open_session, weights_info
 from priorbake.models.vggt.preprocess import (
     PATCH,
@@ -49,6 +50,7 @@ __all__ = [
     "VGGT_SIZE",
     "Placement",
     "VGGTModel",
+    "VggtPass",
     "crop_geometry",
     "decode_pose_enc",
     "frames_first",
@@ -205,7 +207,26 @@ def input_layout(
 # --------------------------------------------------------------------------- the model
 
 
-class VGGTModel(PriorModel):
+@dataclass
+class VggtPass:
+    """VGGT's record of one pass (``BatchResult.state``).
+
+    ``run`` fills ``outputs`` (the session's raw outputs) and ``layout`` (where
+    the views sit in the input frame); ``finish`` consumes ``outputs`` (sets it
+    to None) and reports ``placements`` (view index -> :meth:`Placement.as_dict`),
+    ``nonfinite`` (views whose prediction had NaN/Inf, blanked so that they fail)
+    and ``fov`` (view index -> (fov_h, fov_w) radians of the input frame, when the
+    export predicts cameras).
+    """
+
+    outputs: dict[str, np.ndarray] | None
+    layout: _Prepared
+    placements: dict[int, dict[str, Any]] = field(default_factory=dict)
+    nonfinite: list[int] = field(default_factory=list)
+    fov: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+class VGGTModel(PriorModel[VggtPass]):
     """VGGT from an ONNX export, run in windows of neighbouring views.
 
     Attributes:
@@ -218,7 +239,7 @@ class VGGTModel(PriorModel):
 
     name = "vggt"
     kind = "multiview"
-    depth_kind = "relative"
+    depth_kind = DepthKind.RELATIVE
     has_confidence = True
     allows_nan = False
 
@@ -341,7 +362,9 @@ class VGGTModel(PriorModel):
             x = np.concatenate([x, np.repeat(x[-1:], self.static_frames - n, axis=0)])
         return _Prepared(indices, x, placements)
 
-    def run(self, scene: Scene, batch: Batch, images) -> BatchResult:
+    def run(
+        self, scene: Scene, batch: Batch, images: _Prepared | dict[int, LoadedImage]
+    ) -> BatchResult[VggtPass]:
         prepared = images if isinstance(images, _Prepared) else self.prepare(scene, batch, images)
         wanted = [self.roles["depth"], self.roles["depth_conf"]]
         if "pose_enc" in self.roles:
@@ -353,15 +376,18 @@ class VGGTModel(PriorModel):
         # so a pass waiting for the writer holds only its outputs.
         layout = _Prepared(prepared.indices, None, prepared.placements, prepared.tensor.shape[0])
         result = BatchResult(
-            predictions={}, seconds_in_model=seconds, extras={"raw": out, "prepared": layout}
+            predictions={}, seconds_in_model=seconds, state=VggtPass(outputs=out, layout=layout)
         )
         return result if isinstance(images, _Prepared) else self.finish(scene, batch, result)
 
-    def finish(self, scene: Scene, batch: Batch, result: BatchResult) -> BatchResult:
-        if "raw" not in result.extras:
+    def finish(
+        self, scene: Scene, batch: Batch, result: BatchResult[VggtPass]
+    ) -> BatchResult[VggtPass]:
+        state = result.state
+        if state is None or state.outputs is None:
             return result
-        out = result.extras.pop("raw")
-        prepared = result.extras.pop("prepared")
+        out, state.outputs = state.outputs, None
+        prepared = state.layout
         indices, placements = prepared.indices, prepared.placements
         n = len(indices)
         frames = prepared.frames
@@ -385,19 +411,16 @@ class VGGTModel(PriorModel):
             predictions[i] = ViewPrediction(depth_model=d, confidence_raw=c)
 
         cams = None
-        extras: dict = {
-            "placements": {i: p.as_dict() for i, p in zip(indices, placements, strict=True)},
-            "nonfinite": nonfinite,
-        }
+        state.placements = {i: p.as_dict() for i, p in zip(indices, placements, strict=True)}
+        state.nonfinite = nonfinite
         if "pose_enc" in self.roles:
             pose = frames_first(out[self.roles["pose_enc"]], frames, "pose_enc")[:n]
             if np.isfinite(pose).all():
                 cam_from_world, fov = decode_pose_enc(pose)
                 cams = {i: cam_from_world[k] for k, i in enumerate(indices)}
-                extras["fov"] = {i: fov[k] for k, i in enumerate(indices)}
+                state.fov = {i: fov[k] for k, i in enumerate(indices)}
         result.predictions = predictions
         result.cam_from_world = cams
-        result.extras.update(extras)
         return result
 
     def close(self) -> None:
@@ -410,7 +433,7 @@ class _Prepared:
 
     indices: list[int]
     tensor: np.ndarray | None
-    placements: list
+    placements: list[Placement]
     frames: int = 0
 
     def __post_init__(self) -> None:
