@@ -63,9 +63,9 @@ def run_demo(
     if on_scene is not None:
         on_scene(root, time.perf_counter() - started)
     scene = load_scene(str(root))
-    model = load_model(model_name, weights=weights, device=device)
     path = store_path(out_path / "cache", scene.id)
-    summary = bake(scene, model, path, force=True, progress=progress, on_start=on_start)
+    with load_model(model_name, weights=weights, device=device) as model:
+        summary = bake(scene, model, path, force=True, progress=progress, on_start=on_start)
     inspection = inspect_cache(path)
     report = evaluate_cache(path, [summary.prior])
     preview = write_preview(open_cache(path), out_path / "preview.png")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from contextlib import ExitStack
+
 import click
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -126,7 +128,7 @@ def run(
     from priorbake.models.registry import load_model
     from priorbake.scene import load_scene
 
-    with user_errors():
+    with user_errors(), ExitStack() as models:
         loaded = load_scene(scene, data_root, split=split, undistort=undistort)
         options = {
             "max_frames": max_frames,
@@ -136,7 +138,9 @@ def run(
             "resolution": resolution,
         }
         _check_options(model_name, spec, options)
-        model = load_model(model_name, weights=weights, device=device, spec=spec, options=options)
+        model = models.enter_context(
+            load_model(model_name, weights=weights, device=device, spec=spec, options=options)
+        )
         fallback = getattr(getattr(model, "session", None), "fallback_message", None)
         for note in [*loaded.extras.get("warnings", []), *([fallback] if fallback else [])]:
             console.print(f"[yellow]note:[/] {escape(note)}")

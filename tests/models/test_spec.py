@@ -14,6 +14,7 @@ from priorbake.errors import InputError
 from priorbake.geometry.cameras import pixel_rays
 from priorbake.models.base import Batch, DepthKind
 from priorbake.models.preprocess import InputPolicy, plan_input
+from priorbake.models.registry import load_model
 from priorbake.models.spec.model import (
     SpecModel,
     builtin_specs,
@@ -182,6 +183,15 @@ def test_da2_dynamic_both_conventions(tmp_path, input_name, output_name, out_ran
     np.testing.assert_allclose(pred.depth_model[:, 2:-2], rgb[:, 2:-2, 0], rtol=0, atol=1e-4)
     flat = model.predict(np.full((H, W, 3), 0.3, np.float32), _K()).depth_model
     np.testing.assert_allclose(flat, 0.3, rtol=0, atol=1e-6)
+
+
+def test_a_model_is_a_context_manager_that_closes_its_session(tmp_path):
+    path = tmp_path / "da2.onnx"
+    da2_model(path)
+    with load_model("depth-anything-v2", weights=path) as model:
+        assert model.session.session is not None
+        model.predict(_ramp_image(), _K())
+    assert model.session.session is None
 
 
 def test_da2_unnormalisation_is_exact(tmp_path):
