@@ -19,9 +19,9 @@ import numpy as np
 
 from priorbake.checks import check_shape
 from priorbake.errors import InputError
-from priorbake.scene.colmap import IMAGE_EXTENSIONS, natural_key
-from priorbake.scene.images import image_has_alpha, read_image_size
-from priorbake.scene.types import Scene, View
+from priorbake.scene.images import read_image_size
+from priorbake.scene.loading import IMAGE_EXTENSIONS, build_scene, image_view
+from priorbake.scene.types import Scene
 
 __all__ = ["blender_cam_from_world", "blender_intrinsics", "load_blender", "transforms_path"]
 
@@ -186,27 +186,22 @@ def load_blender(
         except ValueError:  # an absolute file_path outside the scene
             name = image_path.name
         views.append(
-            View(
-                name=name,
-                image_path=image_path.resolve(),
-                size=size,
-                K=blender_intrinsics(meta, frame, size, source),
-                cam_from_world=blender_cam_from_world(c2w),
-                alpha_mask=image_has_alpha(image_path),
+            image_view(
+                name,
+                image_path,
+                size,
+                blender_intrinsics(meta, frame, size, source),
+                blender_cam_from_world(c2w),
             )
         )
-    views.sort(key=lambda v: natural_key(v.name))
-    names = [v.name for v in views]
-    if len(set(names)) != len(names):
-        raise InputError(
-            f"{source}: the same image appears in several frames; remove the duplicates"
-        )
-    return Scene(
-        id=scene_id,
+    return build_scene(
+        views,
+        scene_id=scene_id,
         layout=layout,
-        root=root.resolve(),
-        image_dir=root.resolve(),
-        views=views,
+        root=root,
+        image_dir=root,
+        source=source,
+        entries="frames",
         split=split,
         extras={"transforms": str(source)},
     )

@@ -16,17 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from priorbake.errors import InputError
-from priorbake.scene.images import image_has_alpha
-from priorbake.scene.types import Scene, View
+from priorbake.scene.loading import build_scene, find_mask_dir, image_view
+from priorbake.scene.types import Scene
 
 __all__ = [
     "PINHOLE_MODELS",
     "UNDISTORTED_DIR",
-    "find_mask",
     "find_sparse_model",
     "intrinsics_matrix",
     "load_colmap",
-    "natural_key",
     "read_model",
     "undistort_scene",
 ]
@@ -36,28 +34,6 @@ PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 _ZERO_DISTORTION_OK = {"SIMPLE_RADIAL": 3, "RADIAL": 3, "OPENCV": 4, "FULL_OPENCV": 4}
 UNDISTORTED_DIR = "priorbake_undistorted"
 MODEL_FILES = ("cameras", "images", "points3D")
-IMAGE_EXTENSIONS = (
-    ".png",
-    ".jpg",
-    ".jpeg",
-    ".JPG",
-    ".JPEG",
-    ".PNG",
-    ".tif",
-    ".tiff",
-    ".bmp",
-    ".webp",
-    ".exr",
-)
-
-
-def natural_key(name: str) -> tuple:
-    """Sort key that compares digit runs as numbers (``r_2`` before ``r_10``)."""
-    import re
-
-    return tuple(
-        (0, int(p), p) if p.isdigit() else (1, 0, p) for p in re.split(r"(\d+)", name) if p
-    )
 
 
 def find_sparse_model(root: str | Path) -> Path | None:
@@ -324,36 +300,6 @@ def undistort_scene(root: str | Path, sparse_dir: str | Path, image_dir: str | P
     return out
 
 
-_MASK_DIRS = ("mask", "masks")
-
-
-def find_mask(mask_dir: Path | None, name: str) -> Path | None:
-    """The mask file for an image name: same relative name, same stem with any image
-    extension, or (DTU's two numberings, ``000000.png`` vs ``000.png``) the same number."""
-    if mask_dir is None:
-        return None
-    rel = Path(name)
-    candidates = [mask_dir / rel]
-    candidates += [mask_dir / rel.with_suffix(ext) for ext in (".png", ".jpg", ".PNG", ".JPG")]
-    candidates += [mask_dir / rel.parent / (rel.name + ".png")]
-    if rel.stem.isdigit():
-        number = int(rel.stem)
-        for width in (3, 4, 5, 6, 0):
-            stem = f"{number:0{width}d}" if width else str(number)
-            candidates += [mask_dir / rel.parent / f"{stem}{ext}" for ext in (".png", ".jpg")]
-    for candidate in candidates:
-        if candidate.is_file():
-            return candidate
-    return None
-
-
-def _mask_dir(root: Path) -> Path | None:
-    for name in _MASK_DIRS:
-        if (root / name).is_dir():
-            return root / name
-    return None
-
-
 def _sparse_arrays(rec, arrays):
     """Point ids (P,) uint64 sorted, xyz (P, 3), and a function image -> (xy (N, 2), ids (N,)).
 
@@ -424,7 +370,7 @@ def load_colmap(
         )
     rec, arrays = read_model(sparse_dir, with_arrays=True)
     extras: dict = {"sparse_dir": str(sparse_dir)}
-    mask_dir = _mask_dir(root)
+    mask_dir = find_mask_dir(root)
     if undistort and _has_distortion(rec):
         undistorted = undistort_scene(root, sparse_dir, image_dir)
         extras["undistorted_from"] = str(sparse_dir)
@@ -469,14 +415,13 @@ def load_colmap(
         in_front = depth > 0
         points2d, points_depth = xy[known][in_front], depth[in_front]
         views.append(
-            View(
-                name=image.name,
-                image_path=image_path.resolve(),
-                size=(int(camera.width), int(camera.height)),
-                K=intrinsics[image.camera_id].copy(),
-                cam_from_world=cam_from_world,
-                mask_path=find_mask(mask_dir, image.name),
-                alpha_mask=image_has_alpha(image_path),
+            image_view(
+                image.name,
+                image_path,
+                (int(camera.width), int(camera.height)),
+                intrinsics[image.camera_id].copy(),
+                cam_from_world,
+                mask_dir=mask_dir,
                 points2d=points2d,
                 points_depth=points_depth,
             )
@@ -485,13 +430,13 @@ def load_colmap(
         raise InputError(
             f"{sparse_dir}: the model has no registered images; rerun the reconstruction"
         )
-    views.sort(key=lambda v: natural_key(v.name))
-    return Scene(
-        id=scene_id,
+    return build_scene(
+        views,
+        scene_id=scene_id,
         layout=layout,
-        root=root.resolve(),
-        image_dir=image_dir.resolve(),
-        views=views,
+        root=root,
+        image_dir=image_dir,
+        source=sparse_dir,
         points3d=points3d,
         extras=extras,
     )

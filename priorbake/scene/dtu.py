@@ -23,16 +23,21 @@ import numpy as np
 
 from priorbake.checks import check_shape
 from priorbake.errors import InputError
-from priorbake.scene.colmap import IMAGE_EXTENSIONS, find_mask, natural_key
-from priorbake.scene.images import image_has_alpha, read_image_size
-from priorbake.scene.types import Scene, View
+from priorbake.scene.images import read_image_size
+from priorbake.scene.loading import (
+    IMAGE_EXTENSIONS,
+    build_scene,
+    find_mask_dir,
+    image_view,
+    natural_key,
+)
+from priorbake.scene.types import Scene
 
 __all__ = ["CAMERAS_FILE", "decompose_projection", "find_idr_cameras", "load_dtu_idr"]
 
 CAMERAS_FILE = "cameras.npz"
 _CAMERA_FILES = ("cameras.npz", "cameras_sphere.npz", "cameras_large.npz")
 _IMAGE_DIRS = ("images", "image")
-_MASK_DIRS = ("mask", "masks")
 _INTEGER_TO_HALF = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
 
 
@@ -121,7 +126,7 @@ def load_dtu_idr(root: str | Path, *, scene_id: str, layout: str = "dtu-idr") ->
             f"{source}: {len(indices)} cameras but {len(images)} images in {image_dir}; "
             "the scan's images and cameras.npz must match"
         )
-    mask_dir = next((root / n for n in _MASK_DIRS if (root / n).is_dir()), None)
+    mask_dir = find_mask_dir(root)
     views, scale_mats = [], []
     for index, image_path in zip(indices, images, strict=True):
         world_mat = arrays[f"world_mat_{index}"]
@@ -138,23 +143,22 @@ def load_dtu_idr(root: str | Path, *, scene_id: str, layout: str = "dtu-idr") ->
         P[: world_mat.shape[0], :] = world_mat
         K, cam_from_world = decompose_projection(P @ scale_mat)
         scale_mats.append(scale_mat.astype(np.float64))
-        name = image_path.name
         views.append(
-            View(
-                name=name,
-                image_path=image_path.resolve(),
-                size=read_image_size(image_path),
-                K=K,
-                cam_from_world=cam_from_world,
-                mask_path=find_mask(mask_dir, name),
-                alpha_mask=image_has_alpha(image_path),
+            image_view(
+                image_path.name,
+                image_path,
+                read_image_size(image_path),
+                K,
+                cam_from_world,
+                mask_dir=mask_dir,
             )
         )
-    return Scene(
-        id=scene_id,
+    return build_scene(
+        views,
+        scene_id=scene_id,
         layout=layout,
-        root=root.resolve(),
-        image_dir=image_dir.resolve(),
-        views=views,
+        root=root,
+        image_dir=image_dir,
+        source=source,
         extras={"cameras": str(source), "scale_mat": np.stack(scale_mats)},
     )
