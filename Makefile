@@ -11,6 +11,7 @@ DATA_ROOT ?= data
 MODEL ?= vggt
 RUN_ARGS ?=
 
+# The benchmark splits; tests/test_makefile.py checks them against priorbake.scene.datasets.
 DTU_SCENES := $(addprefix dtu/scan,24 37 40 55 63 65 69 83 97 105 106 110 114 118 122)
 TNT_SCENES := $(addprefix tnt/,Barn Caterpillar Courthouse Ignatius Meetingroom Truck)
 SHINY_SCENES := $(addprefix shiny_blender/,car coffee helmet toaster)

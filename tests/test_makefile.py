@@ -45,3 +45,34 @@ def test_priors_target_bakes_in_parallel_and_skips_complete(tmp_path):
     assert second.returncode == 0
     assert "toy/a: planesweep complete, skipped" in second.stdout
     assert "toy/b: planesweep complete, skipped" in second.stdout
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="GNU make is not installed")
+def test_benchmark_scene_lists_match_the_library():
+    """The Makefile keeps its own lists (make needs them before priorbake is installed);
+    priorbake.scene.datasets is the source they must agree with."""
+    from priorbake.scene.datasets import benchmark_scenes
+
+    recipe = (
+        "print-benchmark-scenes: ; @echo $(DTU_SCENES); echo $(TNT_SCENES); echo $(SHINY_SCENES)"
+    )
+    out = subprocess.run(
+        [
+            "make",
+            "-C",
+            str(REPO),
+            "--no-print-directory",
+            "-s",
+            "--eval",
+            recipe,
+            recipe.split(":")[0],
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.splitlines()
+    assert [line.split() for line in out] == [
+        benchmark_scenes("dtu"),
+        benchmark_scenes("tnt"),
+        benchmark_scenes("shiny_blender"),
+    ]
