@@ -42,7 +42,7 @@ import numpy as np
 
 from priorbake.checks import Dims, as_K, check_array, check_shape, expected
 from priorbake.errors import InputError
-from priorbake.geometry.cameras import relative_pose
+from priorbake.geometry.cameras import pixel_offset, relative_pose
 from priorbake.geometry.confidence import normalize_confidence
 
 __all__ = [
@@ -112,8 +112,8 @@ def _relative_homography(ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_world, p
     multiply-adds).
     """
     R_rel, t_rel = relative_pose(ref_cam_from_world, nbr_cam_from_world)
-    to_index = np.array([[1.0, 0.0, pad - 0.5], [0.0, 1.0, pad - 0.5], [0.0, 0.0, 1.0]])
-    from_index = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+    to_index = pixel_offset(pad - 0.5)
+    from_index = pixel_offset(0.5)
     G = to_index @ nbr_K @ R_rel @ np.linalg.inv(ref_K) @ from_index
     q = to_index @ nbr_K @ t_rel
     return G, q, R_rel

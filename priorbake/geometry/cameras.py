@@ -17,6 +17,7 @@ __all__ = [
     "backproject",
     "camera_centers",
     "look_at",
+    "pixel_offset",
     "pixel_rays",
     "project",
     "relative_pose",
@@ -113,6 +114,17 @@ def view_neighbours(cam_from_world: np.ndarray, k: int) -> np.ndarray:
     np.fill_diagonal(score, np.inf)
     order = np.lexsort((np.broadcast_to(np.arange(n_views), score.shape), score), axis=1)
     return order[:, :k].astype(np.int64)
+
+
+def pixel_offset(offset: float) -> np.ndarray:
+    """(3, 3) homography that adds ``offset`` to both pixel coordinates.
+
+    ``pixel_offset(0.5)`` takes integer pixel indices (cv2.remap's and
+    warpPerspective's convention, pixel centre at (j, i)) to this package's +0.5
+    convention; ``pixel_offset(-0.5)`` goes back. So ``pixel_offset(-0.5) @ K``
+    is K for index coordinates.
+    """
+    return np.array([[1.0, 0.0, offset], [0.0, 1.0, offset], [0.0, 0.0, 1.0]])
 
 
 def separable_rays(K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray] | None:

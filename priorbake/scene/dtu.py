@@ -23,6 +23,7 @@ import numpy as np
 
 from priorbake.checks import check_shape
 from priorbake.errors import InputError
+from priorbake.geometry.cameras import pixel_offset
 from priorbake.scene.images import read_image_size
 from priorbake.scene.loading import (
     IMAGE_EXTENSIONS,
@@ -38,7 +39,6 @@ __all__ = ["CAMERAS_FILE", "decompose_projection", "find_idr_cameras", "load_dtu
 CAMERAS_FILE = "cameras.npz"
 _CAMERA_FILES = ("cameras.npz", "cameras_sphere.npz", "cameras_large.npz")
 _IMAGE_DIRS = ("images", "image")
-_INTEGER_TO_HALF = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
 
 
 def find_idr_cameras(root: str | Path) -> Path | None:
@@ -71,7 +71,7 @@ def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     K = K / K[2, 2]
     centre = (centre_h[:3] / centre_h[3]).reshape(3)
     t = -R @ centre
-    return _INTEGER_TO_HALF @ K, np.concatenate([R, t[:, None]], axis=1)
+    return pixel_offset(0.5) @ K, np.concatenate([R, t[:, None]], axis=1)
 
 
 def _image_dir(root: Path) -> Path:

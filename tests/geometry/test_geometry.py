@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from priorbake.errors import InputError, ShapeError
-from priorbake.geometry.cameras import backproject, camera_centers, pixel_rays, project
+from priorbake.geometry.cameras import (
+    backproject,
+    camera_centers,
+    pixel_offset,
+    pixel_rays,
+    project,
+)
 from priorbake.geometry.confidence import normalize_confidence
 from priorbake.geometry.fitting import fit_scale_shift, robust_fit_scale_shift, umeyama_sim3
 from priorbake.geometry.normals import normals_from_depth, orient_normals
@@ -292,3 +298,11 @@ def test_relative_pose_maps_one_camera_frame_to_another():
     in_a = X @ a[:, :3].T + a[:, 3]
     in_b = X @ b[:, :3].T + b[:, 3]
     np.testing.assert_allclose(in_a @ R.T + t, in_b, atol=1e-12)
+
+
+def test_pixel_offset_moves_index_coordinates_to_pixel_centres():
+    # Index (j, i) = (2, 1) is the pixel whose centre is (2.5, 1.5).
+    np.testing.assert_array_equal(pixel_offset(0.5) @ [2.0, 1.0, 1.0], [2.5, 1.5, 1.0])
+    np.testing.assert_array_equal(pixel_offset(-0.5) @ pixel_offset(0.5), np.eye(3))
+    # K for index coordinates: the principal point moves by half a pixel, nothing else.
+    np.testing.assert_array_equal(pixel_offset(-0.5) @ K, K - [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])

@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 
 from priorbake.errors import InputError
-from priorbake.geometry.cameras import camera_centers, relative_pose, view_neighbours
+from priorbake.geometry.cameras import camera_centers, pixel_offset, relative_pose, view_neighbours
 from priorbake.geometry.resample import resize_map, scale_intrinsics
 from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel, ViewPrediction
 from priorbake.models.planesweep.cost import (
@@ -150,9 +150,7 @@ def plane_homographies(
     n = np.array([0.0, 0.0, 1.0])
     depths = np.asarray(depths, dtype=np.float64).reshape(-1)
     M = R[None] + (t[:, None] * n[None, :])[None] / depths[:, None, None]
-    shift = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
-    unshift = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
-    return unshift @ K_src @ M @ np.linalg.inv(K_ref) @ shift
+    return pixel_offset(-0.5) @ K_src @ M @ np.linalg.inv(K_ref) @ pixel_offset(0.5)
 
 
 def _grey(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
