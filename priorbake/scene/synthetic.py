@@ -9,6 +9,10 @@ octaves finer than about two pixels are faded out per pixel (from the pixel's
 footprint on the surface) so that one ray per pixel does not alias. Shading is
 a mild view-independent Lambertian term, so the images are photo-consistent.
 
+The world is a tuple of shapes (:data:`DEMO_WORLD`; :class:`Ground`, :class:`Sphere`,
+:class:`Box`, :class:`Cylinder`) that :func:`cast_rays` and :func:`surface_maps` ray cast
+exactly; the tests' scene writers build their own worlds from the same shapes.
+
 Layout written under ``root`` (the COLMAP layout ``load_scene`` reads)::
 
     images/0000.png ...        8-bit RGB
@@ -27,6 +31,8 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -35,10 +41,18 @@ import numpy as np
 from priorbake.geometry.cameras import look_at
 
 __all__ = [
+    "DEMO_WORLD",
     "SYNTHETIC_VERSION",
+    "Box",
+    "Cylinder",
+    "Ground",
+    "Shape",
+    "Sphere",
+    "cast_rays",
     "generate_scene",
-    "ring_cameras",
     "render_view",
+    "ring_cameras",
+    "surface_maps",
 ]
 
 SYNTHETIC_VERSION = 1
@@ -47,20 +61,14 @@ _GROUND_HALF = 2.8
 _TARGET = np.array([0.0, 0.0, 0.35])
 _LIGHT = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
 
-# (kind, parameters, base colour RGB, texture offset)
-_SPHERES = [
-    (np.array([-0.75, -0.45, 0.5]), 0.5, (0.95, 0.55, 0.35), 11.0),
-    (np.array([-0.15, -1.35, 0.25]), 0.25, (0.45, 0.85, 0.55), 23.0),
-]
-_BOX = (
-    np.array([0.8, -0.3, 0.4]),
-    np.array([0.38, 0.3, 0.4]),
-    math.radians(30.0),
-    (0.4, 0.6, 0.95),
-    37.0,
+#: Each shape of the demo world's base colour (RGB) and texture offset, in :data:`DEMO_WORLD`'s order.
+_LOOKS = (
+    ((0.85, 0.8, 0.75), 0.0),
+    ((0.95, 0.55, 0.35), 11.0),
+    ((0.45, 0.85, 0.55), 23.0),
+    ((0.4, 0.6, 0.95), 37.0),
+    ((0.9, 0.85, 0.4), 53.0),
 )
-_CYLINDER = (np.array([0.15, 0.9]), 0.38, (0.0, 1.0), (0.9, 0.85, 0.4), 53.0)
-_GROUND_COLOUR = (0.85, 0.8, 0.75)
 _SKY = np.array([0.78, 0.86, 0.95])
 
 # value-noise octaves: base frequency (cycles per scene unit) and amplitude decay
@@ -157,51 +165,75 @@ def ring_cameras(n_views: int, size: tuple[int, int]) -> tuple[np.ndarray, np.nd
     return K, poses
 
 
-def _intersect(origin: np.ndarray, dirs: np.ndarray):
-    """Nearest hit of rays origin + t dirs; returns t (N,), normal (N,3), colour (N,3), offset (N,)."""
-    n = len(dirs)
-    t_best = np.full(n, np.inf)
-    normal = np.zeros((n, 3))
-    colour = np.zeros((n, 3))
-    offset = np.zeros(n)
+@dataclass(frozen=True)
+class Ground:
+    """The ground z = 0, seen from above: a square of half-size ``half`` around the origin,
+    or the whole plane when ``half`` is None."""
 
-    def take(t: np.ndarray, nrm: np.ndarray, col, off: float) -> None:
-        better = t < t_best
-        t_best[better] = t[better]
-        normal[better] = nrm[better] if nrm.ndim == 2 else nrm
-        colour[better] = col
-        offset[better] = off
+    half: float | None = None
 
-    eps = 1e-6
-    # ground square z = 0
+
+@dataclass(frozen=True)
+class Sphere:
+    centre: tuple[float, float, float]
+    radius: float
+
+
+@dataclass(frozen=True)
+class Box:
+    """A box of half-extents ``half`` around ``centre``, turned by ``yaw`` (radians) about z."""
+
+    centre: tuple[float, float, float]
+    half: tuple[float, float, float]
+    yaw: float = 0.0
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """A vertical cylinder around ``axis_xy`` from z = ``z_range[0]`` up, closed by a top cap."""
+
+    axis_xy: tuple[float, float]
+    radius: float
+    z_range: tuple[float, float]
+
+
+Shape = Ground | Sphere | Box | Cylinder
+
+_EPS = 1e-6
+
+
+def _ground(origin: np.ndarray, dirs: np.ndarray, shape: Ground):
     with np.errstate(divide="ignore", invalid="ignore"):
         t = -origin[2] / dirs[:, 2]
-    p = origin + t[:, None] * dirs
-    ok = (
-        (dirs[:, 2] < 0)
-        & (t > eps)
-        & (np.abs(p[:, 0]) <= _GROUND_HALF)
-        & (np.abs(p[:, 1]) <= _GROUND_HALF)
-    )
-    take(np.where(ok, t, np.inf), np.array([0.0, 0.0, 1.0]), _GROUND_COLOUR, 0.0)
+    ok = (dirs[:, 2] < 0) & (t > _EPS)
+    if shape.half is not None:
+        p = origin + t[:, None] * dirs
+        ok &= (np.abs(p[:, 0]) <= shape.half) & (np.abs(p[:, 1]) <= shape.half)
+    yield np.where(ok, t, np.inf), np.array([0.0, 0.0, 1.0])
 
+
+def _sphere(origin: np.ndarray, dirs: np.ndarray, shape: Sphere):
+    centre = np.asarray(shape.centre, dtype=np.float64)
     a = np.einsum("ij,ij->i", dirs, dirs)
-    for centre, radius, col, off in _SPHERES:
-        oc = origin - centre
-        b = 2.0 * dirs @ oc
-        c = oc @ oc - radius * radius
-        disc = b * b - 4.0 * a * c
-        ok = disc > 0
-        t = np.where(ok, (-b - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * a), np.inf)
-        t = np.where(t > eps, t, np.inf)
-        nrm = (origin + t[:, None] * dirs - centre) / radius
-        take(t, np.nan_to_num(nrm), col, off)
+    oc = origin - centre
+    b = 2.0 * dirs @ oc
+    c = oc @ oc - shape.radius * shape.radius
+    disc = b * b - 4.0 * a * c
+    ok = disc > 0
+    t = np.where(ok, (-b - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * a), np.inf)
+    t = np.where(t > _EPS, t, np.inf)
+    nrm = (origin + t[:, None] * dirs - centre) / shape.radius
+    yield t, np.nan_to_num(nrm)
 
-    # box rotated about z: slab test in its own frame
-    centre, half, yaw, col, off = _BOX
-    cz, sz = math.cos(yaw), math.sin(yaw)
+
+def _box(origin: np.ndarray, dirs: np.ndarray, shape: Box):
+    # Slab test in the box's own frame; a ray parallel to a slab through its edge
+    # gives 0 * inf = NaN, which must neither enter nor leave the slab.
+    n = len(dirs)
+    half = np.asarray(shape.half, dtype=np.float64)
+    cz, sz = math.cos(shape.yaw), math.sin(shape.yaw)
     box_from_world = np.array([[cz, sz, 0.0], [-sz, cz, 0.0], [0.0, 0.0, 1.0]])
-    o_local = box_from_world @ (origin - centre)
+    o_local = box_from_world @ (origin - np.asarray(shape.centre, dtype=np.float64))
     d_local = dirs @ box_from_world.T
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / d_local
@@ -209,16 +241,22 @@ def _intersect(origin: np.ndarray, dirs: np.ndarray):
         t1 = (half - o_local) * inv
     t_near = np.minimum(t0, t1)
     t_far = np.maximum(t0, t1)
+    t_near = np.where(np.isnan(t_near), -np.inf, t_near)
+    t_far = np.where(np.isnan(t_far), np.inf, t_far)
     t_enter = t_near.max(axis=1)
     axis = t_near.argmax(axis=1)
     t_exit = t_far.min(axis=1)
-    ok = (t_enter <= t_exit) & (t_enter > eps)
+    ok = (t_enter <= t_exit) & (t_enter > _EPS)
     nrm_local = np.zeros((n, 3))
     nrm_local[np.arange(n), axis] = -np.sign(d_local[np.arange(n), axis])
-    take(np.where(ok, t_enter, np.inf), nrm_local @ box_from_world, col, off)
+    yield np.where(ok, t_enter, np.inf), nrm_local @ box_from_world
 
-    # vertical cylinder with a top cap
-    axis_xy, radius, (z0, z1), col, off = _CYLINDER
+
+def _cylinder(origin: np.ndarray, dirs: np.ndarray, shape: Cylinder):
+    n = len(dirs)
+    axis_xy = np.asarray(shape.axis_xy, dtype=np.float64)
+    radius = shape.radius
+    z0, z1 = shape.z_range
     oxy = origin[:2] - axis_xy
     dxy = dirs[:, :2]
     a2 = np.einsum("ij,ij->i", dxy, dxy)
@@ -228,17 +266,89 @@ def _intersect(origin: np.ndarray, dirs: np.ndarray):
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (-b2 - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * a2)
     z = origin[2] + t * dirs[:, 2]
-    ok = (disc > 0) & (a2 > 1e-12) & (t > eps) & (z >= z0) & (z <= z1)
+    ok = (disc > 0) & (a2 > 1e-12) & (t > _EPS) & (z >= z0) & (z <= z1)
     p = origin + np.where(ok, t, 0.0)[:, None] * dirs
     nrm = np.zeros((n, 3))
     nrm[:, :2] = (p[:, :2] - axis_xy) / radius
-    take(np.where(ok, t, np.inf), nrm, col, off)
+    yield np.where(ok, t, np.inf), nrm
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (z1 - origin[2]) / dirs[:, 2]
     p = origin + np.nan_to_num(t)[:, None] * dirs
-    ok = (t > eps) & (np.sum((p[:, :2] - axis_xy) ** 2, axis=1) <= radius * radius)
-    take(np.where(ok, t, np.inf), np.array([0.0, 0.0, 1.0]), col, off)
-    return t_best, normal, colour, offset
+    ok = (t > _EPS) & (np.sum((p[:, :2] - axis_xy) ** 2, axis=1) <= radius * radius)
+    yield np.where(ok, t, np.inf), np.array([0.0, 0.0, 1.0])
+
+
+#: The demo world, in ray-casting order (an earlier shape wins a tie).
+DEMO_WORLD: tuple[Shape, ...] = (
+    Ground(half=_GROUND_HALF),
+    Sphere((-0.75, -0.45, 0.5), 0.5),
+    Sphere((-0.15, -1.35, 0.25), 0.25),
+    Box((0.8, -0.3, 0.4), (0.38, 0.3, 0.4), math.radians(30.0)),
+    Cylinder((0.15, 0.9), 0.38, (0.0, 1.0)),
+)
+
+_HITS = {Ground: _ground, Sphere: _sphere, Box: _box, Cylinder: _cylinder}
+
+
+def cast_rays(
+    origin: np.ndarray, dirs: np.ndarray, shapes: Sequence[Shape]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest hit of the rays ``origin + t dirs`` with ``shapes``.
+
+    Args:
+        origin: (3,) world ray origin. dirs: (N, 3) world directions (any length).
+        shapes: the world; on a tie the earlier shape wins.
+    Returns:
+        t (N,) ray parameter of the hit (inf for none), normal (N, 3) outward unit
+        world normal of the surface hit (0 for none), shape (N,) int64 index into
+        ``shapes`` (-1 for none).
+    """
+    origin = np.asarray(origin, dtype=np.float64)
+    dirs = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+    n = len(dirs)
+    t_best = np.full(n, np.inf)
+    normal = np.zeros((n, 3))
+    index = np.full(n, -1, dtype=np.int64)
+    for k, shape in enumerate(shapes):
+        for t, nrm in _HITS[type(shape)](origin, dirs, shape):
+            better = t < t_best
+            t_best[better] = t[better]
+            normal[better] = nrm[better] if nrm.ndim == 2 else nrm
+            index[better] = k
+    return t_best, normal, index
+
+
+def surface_maps(
+    cam_from_world: np.ndarray, rays_cam: np.ndarray, shapes: Sequence[Shape]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Exact z-depth and camera-frame normals along camera rays.
+
+    Args:
+        cam_from_world: (3, 4) ``[R|t]``.
+        rays_cam: (N, 3) camera-frame rays scaled to z = 1 (so the ray parameter is z-depth).
+        shapes: the world (see :func:`cast_rays`).
+    Returns:
+        depth (N,) float64 z-depth, NaN where no surface; normal (N, 3) float64 unit
+        normals in the camera frame facing the camera, NaN where no surface; shape (N,)
+        int64 index of the shape hit (-1 none); dirs (N, 3) the world ray directions.
+    """
+    R = cam_from_world[:, :3]
+    centre = -R.T @ cam_from_world[:, 3]
+    dirs = rays_cam @ R  # rows: R^T d
+    t, normal_world, index = cast_rays(centre, dirs, shapes)
+    hit = index >= 0
+    return np.where(hit, t, np.nan), _camera_normals(normal_world, R, rays_cam, hit), index, dirs
+
+
+def _camera_normals(
+    normal_world: np.ndarray, R: np.ndarray, rays_cam: np.ndarray, hit: np.ndarray
+) -> np.ndarray:
+    """(N, 3) camera-frame normals turned to face the camera, NaN where no hit."""
+    n_cam = normal_world @ R.T
+    facing = np.einsum("ij,ij->i", n_cam, rays_cam) > 0
+    n_cam[facing] *= -1.0
+    n_cam[~hit] = np.nan
+    return n_cam
 
 
 def render_view(
@@ -268,8 +378,10 @@ def render_view(
     pix = np.stack([jj.ravel(), ii.ravel(), np.ones(w * h)], axis=1)
     rays_cam = pix @ np.linalg.inv(K).T  # z = 1, so the ray parameter is the z-depth
     dirs = rays_cam @ R  # rows: R^T d
-    t, normal_world, colour, offset = _intersect(centre, dirs)
-    hit = np.isfinite(t)
+    t, normal_world, index = cast_rays(centre, dirs, DEMO_WORLD)
+    hit = index >= 0
+    colour = np.array([look[0] for look in _LOOKS])[index]
+    offset = np.array([look[1] for look in _LOOKS])[index]
 
     table = _hash_table(seed)
     rgb = np.broadcast_to(_SKY, (w * h, 3)).copy()
@@ -291,10 +403,7 @@ def render_view(
     rgb8 = np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8).reshape(h, w, 3)
 
     depth = np.where(hit, t, np.nan).astype(np.float32).reshape(h, w)
-    n_cam = normal_world @ R.T
-    facing = np.einsum("ij,ij->i", n_cam, rays_cam) > 0
-    n_cam[facing] *= -1.0
-    n_cam[~hit] = np.nan
+    n_cam = _camera_normals(normal_world, R, rays_cam, hit)
     return rgb8, depth, n_cam.astype(np.float32).reshape(h, w, 3)
 
 
@@ -333,7 +442,7 @@ def _sparse_points(
         inside = (z > 0) & (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
         idx = np.flatnonzero(inside)
         centre = -poses[v, :, :3].T @ poses[v, :, 3]
-        t_hit, _, _, _ = _intersect(centre, xyz[idx] - centre)
+        t_hit, _, _ = cast_rays(centre, xyz[idx] - centre, DEMO_WORLD)
         seen = np.abs(t_hit - 1.0) < 1e-6
         for p, ok in zip(idx, seen, strict=True):
             if ok:

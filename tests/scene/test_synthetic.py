@@ -11,7 +11,13 @@ from priorbake.geometry.cameras import backproject, pixel_rays, project
 from priorbake.geometry.normals import normals_from_depth
 from priorbake.geometry.resample import sample_bilinear
 from priorbake.scene import load_scene
-from priorbake.scene.synthetic import _intersect, generate_scene, render_view, ring_cameras
+from priorbake.scene.synthetic import (
+    DEMO_WORLD,
+    cast_rays,
+    generate_scene,
+    render_view,
+    ring_cameras,
+)
 
 SIZE = (96, 72)
 N_VIEWS = 8
@@ -71,7 +77,7 @@ def test_loads_with_the_cameras_it_was_made_with(demo):
         assert d[np.arange(len(nearest)), nearest].max() < 1e-6
         np.testing.assert_allclose(view.points_depth, z[nearest], rtol=1e-9)
         centre = view.camera_center
-        t, _, _, _ = _intersect(centre, points[nearest] - centre)
+        t, _, _ = cast_rays(centre, points[nearest] - centre, DEMO_WORLD)
         np.testing.assert_allclose(t, 1.0, atol=1e-6)
         depth, _ = _gt(demo, view.name[:-4])
         sampled = sample_bilinear(depth, view.points2d)
@@ -112,7 +118,7 @@ def test_depth_of_one_view_matches_another_where_visible(demo):
     )
     # visible in B: B's ray towards the point first hits the point itself (exact ray cast)
     centre_b = -poses[1][:, :3].T @ poses[1][:, 3]
-    t, _, _, _ = _intersect(centre_b, world[inside] - centre_b)
+    t, _, _ = cast_rays(centre_b, world[inside] - centre_b, DEMO_WORLD)
     visible = np.abs(t - 1.0) < 1e-5
     assert visible.mean() > 0.5
     sampled = sample_bilinear(depth_b, xy[inside][visible])
@@ -133,7 +139,7 @@ def test_points_of_one_view_are_hit_by_the_rays_of_another(demo):
     R_a = poses[2][:, :3]
     centre_a = -R_a.T @ poses[2][:, 3]
     dirs = world - centre_a
-    t, _, _, _ = _intersect(centre_a, dirs)  # t = 1 means the first hit is the point itself
+    t, _, _ = cast_rays(centre_a, dirs, DEMO_WORLD)  # t = 1 means the first hit is the point itself
     visible = np.abs(t - 1.0) < 1e-5
     assert visible.mean() > 0.5
     # nothing is hit beyond the point's surface: a first hit is never behind it

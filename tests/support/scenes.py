@@ -1,10 +1,12 @@
 """Analytic test scenes written in the real on-disk formats, with exact ground truth.
 
 The world: the ground plane z = 0 and (by default) an axis-aligned box
-standing on it, both textured by a smooth colour function of the world point.
-Every pixel centre's ray is intersected with that geometry, so depth and
-normals are exact per pixel, and images are rendered from the same
-intersection (point-sampled at pixel centres, no anti-aliasing).
+standing on it (:data:`WORLDS`, built from :mod:`priorbake.scene.synthetic`'s
+shapes), both textured by a smooth colour function of the world point. Every
+pixel centre's ray is cast by ``priorbake.scene.synthetic.surface_maps`` (the
+demo scene's ray caster), so depth and normals are exact per pixel, and images
+are rendered from the same intersection (point-sampled at pixel centres, no
+anti-aliasing).
 
 Builders:
     write_colmap_scene   images/ + sparse/0 (pycolmap, .bin or .txt), optional mask/
@@ -36,14 +38,13 @@ import cv2
 import numpy as np
 
 from priorbake.geometry.cameras import look_at
+from priorbake.scene.synthetic import Box, Ground, Shape, cast_rays, surface_maps
 
 __all__ = [
     "BOX_MAX",
     "BOX_MIN",
+    "WORLDS",
     "SceneInfo",
-    "cast_rays",
-    "look_at",
-    "render_views",
     "texture",
     "write_blender_scene",
     "write_colmap_scene",
@@ -104,11 +105,6 @@ class SceneInfo:
     def n_views(self) -> int:
         return len(self.names)
 
-    @property
-    def inverse_depth(self) -> np.ndarray:
-        """(V, H, W) float64 1 / depth (NaN where nothing)."""
-        return 1.0 / self.depth
-
     def encode_inverse_depth(self, depth: np.ndarray) -> np.ndarray:
         """The [0, 1] value the inverse_depth images store for a depth."""
         return (1.0 / np.asarray(depth, dtype=np.float64) - self.inv_min) / (
@@ -153,45 +149,13 @@ def texture(points: np.ndarray) -> np.ndarray:
     return np.clip(np.stack([r, g, b], axis=-1), 0.0, 1.0)
 
 
-def cast_rays(origins: np.ndarray, dirs: np.ndarray, *, plane: bool = True, box: bool = True):
-    """Nearest hit of rays with the ground plane z = 0 and the box.
-
-    Args:
-        origins: (..., 3) world ray origins; dirs: (..., 3) world directions (any length).
-    Returns:
-        t (...,) ray parameter of the hit (inf for none), normal (..., 3) world normal
-        of the hit surface (unoriented), on_box (...,) bool.
-    """
-    origins, dirs = np.broadcast_arrays(np.asarray(origins, float), np.asarray(dirs, float))
-    shape = dirs.shape[:-1]
-    t_best = np.full(shape, np.inf)
-    normal = np.full(shape + (3,), np.nan)
-    on_box = np.zeros(shape, dtype=bool)
-    if plane:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_plane = -origins[..., 2] / dirs[..., 2]
-        hit = np.isfinite(t_plane) & (t_plane > 1e-9)
-        t_best = np.where(hit, t_plane, t_best)
-        normal[hit] = (0.0, 0.0, 1.0)
-    if box:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / dirs
-            t0 = (BOX_MIN - origins) * inv
-            t1 = (BOX_MAX - origins) * inv
-        t_lo = np.minimum(t0, t1)
-        t_hi = np.maximum(t0, t1)
-        t_lo = np.where(np.isnan(t_lo), -np.inf, t_lo)
-        t_hi = np.where(np.isnan(t_hi), np.inf, t_hi)
-        t_near = t_lo.max(axis=-1)
-        t_far = t_hi.min(axis=-1)
-        axis = t_lo.argmax(axis=-1)
-        hit = (t_near <= t_far) & (t_near > 1e-9) & (t_near < t_best)
-        t_best = np.where(hit, t_near, t_best)
-        box_normal = np.zeros(shape + (3,))
-        np.put_along_axis(box_normal, axis[..., None], 1.0, axis=-1)
-        normal = np.where(hit[..., None], box_normal, normal)
-        on_box = hit
-    return t_best, normal, on_box
+#: The test worlds (:mod:`priorbake.scene.synthetic`'s shapes): the whole ground plane and the box.
+_BOX = Box(tuple((BOX_MIN + BOX_MAX) / 2), tuple((BOX_MAX - BOX_MIN) / 2))
+WORLDS: dict[str, tuple[Shape, ...]] = {
+    "plane_box": (Ground(), _BOX),
+    "plane": (Ground(),),
+    "box": (_BOX,),
+}
 
 
 def _pixel_grid(size: tuple[int, int]) -> np.ndarray:
@@ -208,37 +172,39 @@ def _camera_rays(camera, xy: np.ndarray) -> np.ndarray:
     return np.concatenate([flat, np.ones((flat.shape[0], 1))], axis=1).reshape(xy.shape[:-1] + (3,))
 
 
-def render_views(cameras, cam_from_world: np.ndarray, size, *, plane=True, box=True):
+def _render_views(cameras, cam_from_world: np.ndarray, size, world: str):
     """Exact per-pixel depth, camera-frame normals, box mask, colour and world points.
+
+    The geometry is ray cast by :func:`priorbake.scene.synthetic.surface_maps`;
+    rays come from the pycolmap cameras, so distorted models are rendered
+    through their distortion.
 
     Args:
         cameras: V pycolmap cameras (their model maps pixels to rays).
         cam_from_world: (V, 3, 4).
+        world: a key of :data:`WORLDS`.
     Returns:
-        dict of depth (V, H, W), normal (V, H, W, 3), on_box (V, H, W), rgb (V, H, W, 3), world (V, H, W, 3).
+        dict of depth (V, H, W), normal (V, H, W, 3), on_box (V, H, W), rgb (V, H, W, 3),
+        world (V, H, W, 3).
     """
+    shapes = WORLDS[world]
+    box = shapes.index(_BOX) if _BOX in shapes else -2
     grid = _pixel_grid(size)
+    w, h = size
     out = {k: [] for k in ("depth", "normal", "on_box", "rgb", "world")}
     for camera, pose in zip(cameras, cam_from_world, strict=True):
-        R, t = pose[:, :3], pose[:, 3]
-        rays_cam = _camera_rays(camera, grid)
-        dirs = rays_cam @ R  # R^T applied to each ray
-        centre = -R.T @ t
-        t_hit, n_world, on_box = cast_rays(centre, dirs, plane=plane, box=box)
-        depth = np.where(
-            np.isfinite(t_hit), t_hit, np.nan
-        )  # rays have camera z = 1, so t is z-depth
-        world = centre + dirs * depth[..., None]
-        n_cam = n_world @ R.T
-        facing = np.sum(n_cam * rays_cam, axis=-1) > 0
-        n_cam = np.where(facing[..., None], -n_cam, n_cam)
-        out["depth"].append(depth)
-        out["normal"].append(n_cam)
-        out["on_box"].append(on_box)
-        out["rgb"].append(
-            np.where(np.isfinite(depth)[..., None], texture(np.nan_to_num(world)), 0.0)
-        )
-        out["world"].append(world)
+        rays_cam = _camera_rays(camera, grid).reshape(-1, 3)
+        depth, n_cam, index, dirs = surface_maps(pose, rays_cam, shapes)
+        world_points = -pose[:, :3].T @ pose[:, 3] + dirs * depth[:, None]
+        rgb = np.where(np.isfinite(depth)[:, None], texture(np.nan_to_num(world_points)), 0.0)
+        for key, value in (
+            ("depth", depth),
+            ("normal", n_cam),
+            ("on_box", index == box),
+            ("rgb", rgb),
+            ("world", world_points),
+        ):
+            out[key].append(value.reshape((h, w) + value.shape[1:]))
     return {k: np.stack(v) for k, v in out.items()}
 
 
@@ -298,7 +264,7 @@ def _pinhole_K(camera) -> np.ndarray:
 # COLMAP
 
 
-def _sample_sparse(rng, cameras, poses, size, n_points, *, plane, box):
+def _sample_sparse(rng, cameras, poses, size, n_points, shapes):
     """Random visible surface points with their exact tracks: list of (xyz, [(view, xy, z), ...])."""
     w, h = size
     n_views = len(cameras)
@@ -311,7 +277,7 @@ def _sample_sparse(rng, cameras, poses, size, n_points, *, plane, box):
         R, t = poses[v][:, :3], poses[v][:, 3]
         centre = -R.T @ t
         ray = _camera_rays(cameras[v], xy[None])[0] @ R
-        t_hit, _, _ = cast_rays(centre, ray, plane=plane, box=box)
+        t_hit = cast_rays(centre, ray[None], shapes)[0][0]
         if not np.isfinite(t_hit):
             continue
         xyz = centre + ray * t_hit
@@ -326,7 +292,7 @@ def _sample_sparse(rng, cameras, poses, size, n_points, *, plane, box):
                 continue
             # Visible when the ray through the projection hits nothing nearer (exact occlusion test).
             ray_u = _camera_rays(cameras[u], xy_u[None])[0] @ Ru
-            t_u, _, _ = cast_rays(-Ru.T @ tu, ray_u, plane=plane, box=box)
+            t_u = cast_rays(-Ru.T @ tu, ray_u[None], shapes)[0][0]
             if abs(t_u - cam[2]) <= 1e-6 * cam[2]:
                 track.append((u, xy_u, cam[2]))
         if len(track) >= 2:
@@ -384,7 +350,6 @@ def write_colmap_scene(
     if geometry not in ("plane_box", "plane"):
         raise ValueError(f"geometry: expected 'plane_box' or 'plane', got {geometry!r}")
     root = Path(root)
-    has_box = geometry == "plane_box"
     rng = np.random.default_rng(seed)
     poses = _arc_cameras(
         n_views, radius=3.5, elevation_deg=45.0, span_deg=120.0, target=(0.0, 0.0, 0.3)
@@ -392,7 +357,7 @@ def write_colmap_scene(
     cameras = [
         _colmap_camera(camera_model, size, 1 if shared_camera else i + 1) for i in range(n_views)
     ]
-    gt = render_views(cameras, poses, size, box=has_box)
+    gt = _render_views(cameras, poses, size, geometry)
     if not np.all(np.isfinite(gt["depth"])):
         raise AssertionError(
             "test scene: some pixels see no surface; use a wider image or other size"
@@ -412,7 +377,7 @@ def write_colmap_scene(
             (root / "mask").mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(root / "mask" / name), np.round(mask * 255).astype(np.uint8))
 
-    sparse = _sample_sparse(rng, cameras, poses, size, n_points, plane=True, box=has_box)
+    sparse = _sample_sparse(rng, cameras, poses, size, n_points, WORLDS[geometry])
     # Observations per view, in point order; outliers move the pixel, keep the 3D point.
     per_view = [[] for _ in range(n_views)]  # (point index, xy, depth, outlier)
     w, h = size
@@ -551,7 +516,7 @@ def write_blender_scene(
     camera = pycolmap.Camera(
         model="PINHOLE", width=w, height=h, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
     )
-    gt = render_views([camera] * n_views, poses, size, plane=False, box=True)
+    gt = _render_views([camera] * n_views, poses, size, "box")
     frames, names = [], []
     for i in range(n_views):
         stem = f"{split}/r_{i * index_step}"
@@ -629,7 +594,7 @@ def write_dtu_idr_scene(
     camera = pycolmap.Camera(
         model="PINHOLE", width=w, height=h, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
     )
-    gt = render_views([camera] * n_views, poses, size)
+    gt = _render_views([camera] * n_views, poses, size, "plane_box")
     if not np.all(np.isfinite(gt["depth"])):
         raise AssertionError("test scene: some pixels see no surface")
     scale_mat = np.eye(4)
