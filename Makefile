@@ -38,6 +38,7 @@ test-fast: install
 lint: install
 	$(BIN)/ruff check priorbake tests bench
 	$(BIN)/ruff format --check priorbake tests bench
+	$(BIN)/mypy
 
 demo: install
 	$(PRIORBAKE) demo --out demo-out

@@ -336,7 +336,7 @@ def consistency_score(
         )
         nbr_K, nbr_cfw = _camera(f"neighbour {n}", nbr_Ks[n], nbr_cams_from_world[n])
         nbr_normal = None
-        if use_normals:
+        if use_normals and nbr_normals is not None:
             nbr_normal = np.asarray(nbr_normals[n], dtype=np.float32)
             check_shape(f"nbr_normals[{n}]", nbr_normal, "H W 3", nbr_dims)
         nbr_depth, pad = _pad_for(flag, nbr_depth)

@@ -344,7 +344,9 @@ def evaluate_cache(
                 skipped += 1
                 continue
             w, h = view.size
-            gt_shape = (gt_depth if gt_depth is not None else gt_normal).shape[:2]
+            gt_any = gt_depth if gt_depth is not None else gt_normal
+            assert gt_any is not None  # gts holds only views with some ground truth
+            gt_shape = gt_any.shape[:2]
             if gt_shape != (h, w):
                 what = ground_truth_paths(scene_root, view.name)[
                     "depth" if gt_depth is not None else "normal"
@@ -353,11 +355,7 @@ def evaluate_cache(
                     f"{what}: ground truth is {gt_shape[1]}x{gt_shape[0]} but prior '{prior_name}' stores "
                     f"{view.name} at {w}x{h}; evaluate a cache baked at the images' resolution (--scale 1)"
                 )
-            fg = (
-                np.isfinite(gt_depth)
-                if gt_depth is not None
-                else np.isfinite(gt_normal).all(axis=-1)
-            )
+            fg = np.isfinite(gt_any) if gt_depth is not None else np.isfinite(gt_any).all(axis=-1)
             row: dict = {"prior": prior_name, "view": view.name, "foreground_pixels": int(fg.sum())}
             pred = None
             if view.depth is not None and np.isfinite(view.depth).any():

@@ -67,7 +67,7 @@ def _read_normal_png(path: Path, cam_from_world: np.ndarray | None) -> np.ndarra
         raise InputError(
             f"{path}: world-space normals need the view's camera to be converted; pass cam_from_world"
         )
-    scale = float(np.iinfo(img.dtype).max) if np.issubdtype(img.dtype, np.integer) else 1.0
+    scale = float(np.iinfo(img.dtype.name).max) if np.issubdtype(img.dtype, np.integer) else 1.0
     rgb = img[..., 2::-1].astype(np.float64) / scale
     n_world = rgb * 2.0 - 1.0
     length = np.linalg.norm(n_world, axis=-1)

@@ -103,14 +103,17 @@ def normal_angular_error(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def _check_pair(
-    error: np.ndarray, confidence: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray | None]:
+def _check_error(error: np.ndarray, dims: Dims | None = None) -> np.ndarray:
     error = np.asarray(error, dtype=np.float64)
-    dims = check_shape("error", error, "P")
-    if confidence is not None:
-        confidence = np.asarray(confidence, dtype=np.float64)
-        check_shape("confidence", confidence, "P", dims)
+    check_shape("error", error, "P", dims)
+    return error
+
+
+def _check_pair(error: np.ndarray, confidence: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    dims: Dims = {}
+    error = _check_error(error, dims)
+    confidence = np.asarray(confidence, dtype=np.float64)
+    check_shape("confidence", confidence, "P", dims)
     return error, confidence
 
 
@@ -206,7 +209,7 @@ def random_ause(error: np.ndarray, steps: int = _STEPS) -> float:
     Returns:
         The area between the mean error and the oracle curve.
     """
-    error, _ = _check_pair(error)
+    error = _check_error(error)
     if len(error) == 0:
         return math.nan
     fractions, _, oracle = sparsification(error, np.zeros_like(error), steps)

@@ -209,7 +209,7 @@ def sample_bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
     fu = u - j0
     fv = v - i0
     src = img.astype(np.float64)
-    out = 0.0
+    out = np.zeros(src.shape[2:], dtype=np.float64)
     for ii, jj, wt in (
         (i0, j0, (1 - fv) * (1 - fu)),
         (i0, j1, (1 - fv) * fu),

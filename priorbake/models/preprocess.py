@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from priorbake.checks import as_size, check_array
-from priorbake.errors import ShapeError
+from priorbake.errors import InputError, ShapeError
 
 __all__ = [
     "InputPlan",
@@ -54,8 +54,9 @@ class InputPolicy:
     layout: str = "nchw"
     channels: str = "rgb"
     value_range: tuple[float, float] = (0.0, 1.0)
-    mean: tuple[float, float, float] | None = None
-    std: tuple[float, float, float] | None = None
+    #: Per-channel (R, G, B) normalisation, applied after value_range.
+    mean: tuple[float, ...] | None = None
+    std: tuple[float, ...] | None = None
     mode: str = "resize"
     width: int | None = None
     height: int | None = None
@@ -140,8 +141,10 @@ def plan_input(policy: InputPolicy, onnx_hw: tuple, view_size: tuple[int, int]) 
         s = hs / h
     elif policy.long_side is not None:
         s = policy.long_side / max(w, h)
-    else:
+    elif policy.short_side is not None:
         s = policy.short_side / min(w, h)
+    else:
+        raise InputError("input policy: give width and height, long_side or short_side")
     if policy.mode == "resize":
         nw = ws or _round_to(w * s, m)
         nh = hs or _round_to(h * s, m)

@@ -379,7 +379,12 @@ def load_colmap(
                 f"{mask_dir}: masks are not undistorted and were not used; undistort them like the images"
             )
             mask_dir = None
-        sparse_dir = find_sparse_model(undistorted)
+        found = find_sparse_model(undistorted)
+        if found is None:
+            raise InputError(
+                f"{undistorted}: the undistortion wrote no sparse model; delete the folder and rerun"
+            )
+        sparse_dir = found
         image_dir = undistorted / "images"
         rec, arrays = read_model(sparse_dir, with_arrays=True)
         extras["sparse_dir"] = str(sparse_dir)

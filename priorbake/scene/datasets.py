@@ -43,6 +43,8 @@ DATASETS = {
     "shiny_blender": SHINY_SCENES,
     "nerf_synthetic": NERF_SYNTHETIC_SCENES,
 }
+#: Datasets whose COLMAP scenes get their own layout label.
+_COLMAP_LAYOUTS = {"dtu": "dtu", "tnt": "tnt"}
 _ALIASES = {
     "tanks_and_temples": "tnt",
     "tanksandtemples": "tnt",
@@ -95,12 +97,12 @@ def detect_layout(root: str | Path, dataset: str | None = None) -> str:
     if any(root.glob("transforms_*.json")):
         return "blender"
     if find_sparse_model(root) is not None:
-        return {"dtu": "dtu", "tnt": "tnt"}.get(key, "colmap")
+        return _COLMAP_LAYOUTS.get(key or "", "colmap")
     if find_idr_cameras(root) is not None:
         return "dtu-idr"
     if (root / "sparse").is_dir():
         # An incomplete model folder: the COLMAP loader says what is missing.
-        return {"dtu": "dtu", "tnt": "tnt"}.get(key, "colmap")
+        return _COLMAP_LAYOUTS.get(key or "", "colmap")
     raise InputError(
         f"{root}: not a scene folder (looked for transforms_*.json, sparse/0 or sparse with a COLMAP model, "
         "and cameras.npz); point --scene at a scene folder"

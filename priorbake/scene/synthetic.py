@@ -31,9 +31,10 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -202,7 +203,9 @@ Shape = Ground | Sphere | Box | Cylinder
 _EPS = 1e-6
 
 
-def _ground(origin: np.ndarray, dirs: np.ndarray, shape: Ground):
+def _ground(
+    origin: np.ndarray, dirs: np.ndarray, shape: Ground
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     with np.errstate(divide="ignore", invalid="ignore"):
         t = -origin[2] / dirs[:, 2]
     ok = (dirs[:, 2] < 0) & (t > _EPS)
@@ -212,7 +215,9 @@ def _ground(origin: np.ndarray, dirs: np.ndarray, shape: Ground):
     yield np.where(ok, t, np.inf), np.array([0.0, 0.0, 1.0])
 
 
-def _sphere(origin: np.ndarray, dirs: np.ndarray, shape: Sphere):
+def _sphere(
+    origin: np.ndarray, dirs: np.ndarray, shape: Sphere
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     centre = np.asarray(shape.centre, dtype=np.float64)
     a = np.einsum("ij,ij->i", dirs, dirs)
     oc = origin - centre
@@ -226,7 +231,9 @@ def _sphere(origin: np.ndarray, dirs: np.ndarray, shape: Sphere):
     yield t, np.nan_to_num(nrm)
 
 
-def _box(origin: np.ndarray, dirs: np.ndarray, shape: Box):
+def _box(
+    origin: np.ndarray, dirs: np.ndarray, shape: Box
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     # Slab test in the box's own frame; a ray parallel to a slab through its edge
     # gives 0 * inf = NaN, which must neither enter nor leave the slab.
     n = len(dirs)
@@ -252,7 +259,9 @@ def _box(origin: np.ndarray, dirs: np.ndarray, shape: Box):
     yield np.where(ok, t_enter, np.inf), nrm_local @ box_from_world
 
 
-def _cylinder(origin: np.ndarray, dirs: np.ndarray, shape: Cylinder):
+def _cylinder(
+    origin: np.ndarray, dirs: np.ndarray, shape: Cylinder
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     n = len(dirs)
     axis_xy = np.asarray(shape.axis_xy, dtype=np.float64)
     radius = shape.radius
@@ -287,7 +296,9 @@ DEMO_WORLD: tuple[Shape, ...] = (
     Cylinder((0.15, 0.9), 0.38, (0.0, 1.0)),
 )
 
-_HITS = {Ground: _ground, Sphere: _sphere, Box: _box, Cylinder: _cylinder}
+#: A shape's intersection: (origin, dirs, shape) -> (t (N,), outward normal (N, 3) or (3,)) per surface.
+_Hits = Callable[[np.ndarray, np.ndarray, Any], Iterator[tuple[np.ndarray, np.ndarray]]]
+_HITS: dict[type, _Hits] = {Ground: _ground, Sphere: _sphere, Box: _box, Cylinder: _cylinder}
 
 
 def cast_rays(
@@ -475,15 +486,17 @@ def _write_colmap(
     # each image's observations, in point order, so the track's point2D index is known
     per_image: list[list[np.ndarray]] = [[] for _ in names]
     elements: list[list[tuple[int, int]]] = []
-    for track in tracks:
+    for observations in tracks:
         el = []
-        for v, xy in track:
+        for v, xy in observations:
             el.append((v, len(per_image[v])))
             per_image[v].append(xy)
         elements.append(el)
     for v, name in enumerate(names):
         image = pycolmap.Image(name=name, camera_id=1, image_id=v + 1)
-        image.points2D = [pycolmap.Point2D(np.asarray(xy, dtype=np.float64)) for xy in per_image[v]]
+        image.points2D = pycolmap.Point2DList(
+            [pycolmap.Point2D(np.asarray(xy, dtype=np.float64)) for xy in per_image[v]]
+        )
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(poses[v, :, :3]), poses[v, :, 3].copy())
         rec.add_image_with_trivial_frame(image, pose)
     for p, el in enumerate(elements):

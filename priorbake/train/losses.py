@@ -161,16 +161,19 @@ def geometric_loss(
     Returns:
         The loss as a float.
     """
-    maps = {
+    required = {
         "rendered_normal": np.asarray(rendered_normal),
         "depth_normal": np.asarray(depth_normal),
         "rendered_depth": np.asarray(rendered_depth),
         "prior_normal": np.asarray(prior_normal),
         "prior_depth": np.asarray(prior_depth),
+    }
+    optional = {
         "confidence": None if confidence is None else np.asarray(confidence),
         "image": None if image is None else np.asarray(image),
         "mask": None if mask is None else np.asarray(mask),
     }
+    maps = {**required, **optional}
     check_arrays({name: (maps[name], spec, dtype) for name, spec, dtype in LOSS_MAPS})
     exponent = confidence_exponent(iteration, start, period, end)
     if exponent is None:
@@ -178,27 +181,31 @@ def geometric_loss(
     dtype = np.result_type(
         *(a.dtype for k, a in maps.items() if a is not None and k != "mask"), np.float32
     )
-    n_gs, n_d, n_p = (
-        maps[k].astype(dtype, copy=False)
-        for k in ("rendered_normal", "depth_normal", "prior_normal")
+    n_gs, n_d, n_p, d_gs, d_p = (
+        required[k].astype(dtype, copy=False)
+        for k in (
+            "rendered_normal",
+            "depth_normal",
+            "prior_normal",
+            "rendered_depth",
+            "prior_depth",
+        )
     )
-    d_gs = maps["rendered_depth"].astype(dtype, copy=False)
-    d_p = maps["prior_depth"].astype(dtype, copy=False)
     with np.errstate(invalid="ignore"):
         per_pixel = lambda_normal * (
             np.abs(n_gs - n_p).sum(axis=-1) + np.abs(n_d - n_p).sum(axis=-1)
         ) + lambda_depth * np.abs(d_gs - d_p)
     valid = np.isfinite(per_pixel)
-    if maps["mask"] is not None:
-        valid &= maps["mask"]
+    if (mask_map := optional["mask"]) is not None:
+        valid &= mask_map
     weight = np.ones(per_pixel.shape, dtype=dtype)
-    if maps["confidence"] is not None:
-        conf = maps["confidence"].astype(dtype, copy=False)
+    if (conf_map := optional["confidence"]) is not None:
+        conf = conf_map.astype(dtype, copy=False)
         finite = np.isfinite(conf)
         valid &= finite
         weight = np.clip(np.where(finite, conf, 0), 0, 1) ** dtype.type(exponent)
-    if maps["image"] is not None:
-        weight = weight * image_edge_weight(maps["image"].astype(dtype, copy=False), edge_power)
+    if (image_map := optional["image"]) is not None:
+        weight = weight * image_edge_weight(image_map.astype(dtype, copy=False), edge_power)
     n_valid = int(valid.sum())
     if n_valid == 0:
         return 0.0

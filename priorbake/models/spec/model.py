@@ -17,6 +17,7 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -105,8 +106,12 @@ class OutputSpec:
         """``depth``, ``normal`` or ``confidence``: at most one output per role."""
         return "depth" if self.kind in DEPTH_OUTPUT_KINDS else self.kind
 
-    def to_dict(self) -> dict:
-        d = {"kind": self.kind, "names": list(self.names), "ranks": list(self.ranks)}
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "kind": self.kind,
+            "names": list(self.names),
+            "ranks": list(self.ranks),
+        }
         if self.role == "depth":
             d["scale"] = self.scale
         if self.kind == "normal":
@@ -310,7 +315,7 @@ def _users_of(key: str) -> str:
 # --------------------------------------------------------------------------- the model
 
 
-def _activate(x: np.ndarray, activation: str) -> np.ndarray:
+def _activate(x: np.ndarray, activation: str | None) -> np.ndarray:
     with np.errstate(over="ignore", invalid="ignore"):
         if activation == "exp":
             return np.exp(x)
@@ -470,6 +475,7 @@ class SpecModel(PriorModel[SpecPass]):
                 n = take_vectors(raw[name], name).astype(np.float32)
                 if out.encoding == "unsigned":
                     n = n * np.float32(2.0) - np.float32(1.0)
+                assert out.frame is not None  # the spec schema requires a normal output's frame
                 n = n * frame_to_opencv(out.frame)
                 pred.normal = _unit_facing(crop_to_view(n, plan, size), K)
         return pred

@@ -48,6 +48,7 @@ __all__ = [
     "PATCH",
     "PREPROCESS_MODES",
     "VGGT_SIZE",
+    "PassLayout",
     "Placement",
     "VGGTModel",
     "VggtPass",
@@ -207,6 +208,20 @@ def input_layout(
 # --------------------------------------------------------------------------- the model
 
 
+@dataclass(frozen=True)
+class PassLayout:
+    """Where one pass's views sit in its input.
+
+    ``indices``: the view indices fed, in order; ``placements``: each one's
+    :class:`Placement`; ``frames``: the frames fed (more than the views when a
+    fixed-frame export gets the last view repeated).
+    """
+
+    indices: list[int]
+    placements: list[Placement]
+    frames: int
+
+
 @dataclass
 class VggtPass:
     """VGGT's record of one pass (``BatchResult.state``).
@@ -220,7 +235,7 @@ class VggtPass:
     """
 
     outputs: dict[str, np.ndarray] | None
-    layout: _Prepared
+    layout: PassLayout
     placements: dict[int, dict[str, Any]] = field(default_factory=dict)
     nonfinite: list[int] = field(default_factory=list)
     fov: dict[int, np.ndarray] = field(default_factory=dict)
@@ -360,7 +375,7 @@ class VGGTModel(PriorModel[VggtPass]):
         if self.static_frames and n < self.static_frames:
             # A fixed-frame export gets the last view repeated; its copies are dropped.
             x = np.concatenate([x, np.repeat(x[-1:], self.static_frames - n, axis=0)])
-        return _Prepared(indices, x, placements)
+        return _Prepared(x, PassLayout(indices, placements, int(x.shape[0])))
 
     def run(
         self, scene: Scene, batch: Batch, images: _Prepared | dict[int, LoadedImage]
@@ -372,11 +387,12 @@ class VGGTModel(PriorModel[VggtPass]):
         before = self.session.seconds_in_run
         out = self.session.run({self.roles["images"]: prepared.tensor}, wanted)
         seconds = self.session.seconds_in_run - before
-        # finish needs where the views sit, not the input tensor: drop it now,
-        # so a pass waiting for the writer holds only its outputs.
-        layout = _Prepared(prepared.indices, None, prepared.placements, prepared.tensor.shape[0])
+        # finish needs where the views sit, not the input tensor: the state keeps
+        # only the layout, so a pass waiting for the writer holds only its outputs.
         result = BatchResult(
-            predictions={}, seconds_in_model=seconds, state=VggtPass(outputs=out, layout=layout)
+            predictions={},
+            seconds_in_model=seconds,
+            state=VggtPass(outputs=out, layout=prepared.layout),
         )
         return result if isinstance(images, _Prepared) else self.finish(scene, batch, result)
 
@@ -387,10 +403,10 @@ class VGGTModel(PriorModel[VggtPass]):
         if state is None or state.outputs is None:
             return result
         out, state.outputs = state.outputs, None
-        prepared = state.layout
-        indices, placements = prepared.indices, prepared.placements
+        layout = state.layout
+        indices, placements = layout.indices, layout.placements
         n = len(indices)
-        frames = prepared.frames
+        frames = layout.frames
         depth = frames_first(out[self.roles["depth"]], frames, "depth")[:n]
         conf = frames_first(out[self.roles["depth_conf"]], frames, "depth_conf")[:n]
         if depth.shape != conf.shape:
@@ -429,16 +445,10 @@ class VGGTModel(PriorModel[VggtPass]):
 
 @dataclass
 class _Prepared:
-    """A pass's input tensor and where each view sits in it."""
+    """A pass's input tensor, (frames, 3, H, W), and where its views sit in it."""
 
-    indices: list[int]
-    tensor: np.ndarray | None
-    placements: list[Placement]
-    frames: int = 0
-
-    def __post_init__(self) -> None:
-        if self.tensor is not None:
-            self.frames = int(self.tensor.shape[0])
+    tensor: np.ndarray
+    layout: PassLayout
 
 
 def _finite_in_view(values: np.ndarray, placement: Placement) -> bool:
