@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import shutil
+from collections.abc import Iterator
 from contextlib import contextmanager
 
 import click
 from rich.console import Console
-from rich.progress import TextColumn
+from rich.progress import Task, TextColumn
+from rich.text import Text
 
 from priorbake.errors import InputError, PriorbakeError, RunFailed
 
@@ -33,7 +35,7 @@ class Interrupted(click.ClickException):
 
 
 @contextmanager
-def user_errors():
+def user_errors() -> Iterator[None]:
     """Turn the library's errors into one ``Error: ...`` line and its exit code."""
     try:
         yield
@@ -56,10 +58,8 @@ def _views_per_second(task) -> str:
 class RateColumn(TextColumn):
     """Views per second of a rich progress task."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         super().__init__("")
 
-    def render(self, task):
-        from rich.text import Text
-
+    def render(self, task: Task) -> Text:
         return Text(_views_per_second(task))

@@ -36,7 +36,16 @@ from priorbake.cli.common import console, out, user_errors
 @click.option(
     "--force", is_flag=True, help="Recompute views already done, or with other parameters."
 )
-def confidence(cache_path, prior_name, neighbours, tau, use_normals, depth_prior, target, force):
+def confidence(
+    cache_path: str,
+    prior_name: str,
+    neighbours: int,
+    tau: float,
+    use_normals: bool,
+    depth_prior: str | None,
+    target: str | None,
+    force: bool,
+) -> None:
     """Derive a multi-view consistency confidence for a cached prior."""
     from priorbake.derive.consistency import compute_consistency
 

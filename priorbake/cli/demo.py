@@ -36,7 +36,9 @@ from priorbake.errors import InputError
 )
 @click.option("--size", default="320x240", show_default=True, help="Image size WxH.")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
-def demo(out_dir, model_name, weights, views, size, device):
+def demo(
+    out_dir: str, model_name: str, weights: str | None, views: int, size: str, device: str
+) -> None:
     """Generate a synthetic scene, bake priors, then inspect and evaluate them."""
     import time
 

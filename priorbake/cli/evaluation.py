@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import click
 from rich.markup import escape
 from rich.table import Table
 
 from priorbake.cli.common import out, user_errors
+
+if TYPE_CHECKING:
+    from priorbake.evaluate.evaluation import EvalReport
 
 
 @click.command(name="eval")
@@ -30,7 +35,14 @@ from priorbake.cli.common import out, user_errors
 @click.option(
     "--plot", type=click.Path(dir_okay=False), help="Write the sparsification curves as a PNG."
 )
-def eval_(cache_path, priors, scene_root, per_view, as_json, plot):
+def eval_(
+    cache_path: str,
+    priors: tuple[str, ...],
+    scene_root: str | None,
+    per_view: bool,
+    as_json: bool,
+    plot: str | None,
+) -> None:
     """Measure priors against the scene's ground-truth depth and normals."""
     from priorbake.evaluate.evaluation import evaluate_cache
     from priorbake.report.plots import plot_sparsification
@@ -47,7 +59,7 @@ def eval_(cache_path, priors, scene_root, per_view, as_json, plot):
         out.print(f"sparsification plot: {plot}")
 
 
-def print_eval(report, per_view: bool) -> None:
+def print_eval(report: EvalReport, per_view: bool) -> None:
     from priorbake.evaluate.evaluation import TABLE_COLUMNS
 
     table = Table(*[title for _, title, _ in TABLE_COLUMNS], title=f"eval {report.cache_path}")

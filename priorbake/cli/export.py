@@ -30,7 +30,15 @@ from priorbake.cli.common import out, user_errors
     help="The scene folder, if it moved since the bake.",
 )
 @click.option("--split", help="Blender scenes: the split [default: the baked one].")
-def export(cache_path, prior_name, fmt, out_dir, overwrite, scene_root, split):
+def export(
+    cache_path: str,
+    prior_name: str,
+    fmt: str,
+    out_dir: str | None,
+    overwrite: bool,
+    scene_root: str | None,
+    split: str | None,
+) -> None:
     """Write a cached prior in the layout another trainer reads."""
     from priorbake.export.formats import export_cache
 

@@ -25,7 +25,9 @@ from priorbake.errors import InputError
 )
 @click.option("--prior", "priors", multiple=True, help="Only these priors (repeatable).")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-def inspect(cache_path, validate, preview, priors, as_json):
+def inspect(
+    cache_path: str, validate: bool, preview: str | None, priors: tuple[str, ...], as_json: bool
+) -> None:
     """Report what a cache holds."""
     from priorbake.cache.reader import open_cache
     from priorbake.report.inspection import inspect_cache

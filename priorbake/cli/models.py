@@ -20,7 +20,7 @@ from priorbake.cli.common import out
     is_flag=True,
     help="Print the model guide: where each model comes from, its I/O contract, spec files.",
 )
-def models(models_dir, guide):
+def models(models_dir: str | None, guide: bool) -> None:
     """List the models priorbake knows, whether their weights are in place, and the active runtime."""
     from priorbake.models.onnx import runtime_summary
     from priorbake.models.registry import MODELS, default_weights

@@ -17,6 +17,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,6 +35,9 @@ from priorbake.derive.reprojection import (
 )
 from priorbake.errors import InputError
 from priorbake.geometry.cameras import view_neighbours
+
+if TYPE_CHECKING:
+    from priorbake.cache.reader import Cache
 
 __all__ = [
     "ConsistencyResult",
@@ -119,14 +123,14 @@ def _parameters(
     }
 
 
-def _open(cache):
+def _open(cache: Cache | str | Path) -> Cache:
     import priorbake
 
-    return cache if hasattr(cache, "prior") else priorbake.open_cache(cache)
+    return priorbake.open_cache(cache) if isinstance(cache, str | Path) else cache
 
 
 def iter_consistency(
-    cache,
+    cache: Cache | str | Path,
     prior: str,
     *,
     neighbours: int = 4,

@@ -39,6 +39,7 @@ from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from priorbake.checks import Dims, as_K, check_array, check_shape, expected
 from priorbake.errors import InputError
@@ -147,7 +148,13 @@ def _remap_coords(depth: np.ndarray, G: np.ndarray, q: np.ndarray, ws: _Workspac
     ws.map_y *= ws.tmp
 
 
-def project_depth(ref_depth, ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_world):
+def project_depth(
+    ref_depth: npt.ArrayLike,
+    ref_K: npt.ArrayLike,
+    ref_cam_from_world: npt.ArrayLike,
+    nbr_K: npt.ArrayLike,
+    nbr_cam_from_world: npt.ArrayLike,
+) -> tuple[np.ndarray, np.ndarray]:
     """Where each reference pixel's 3D point lands in a neighbour view.
 
     Args:
@@ -169,15 +176,15 @@ def project_depth(ref_depth, ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_worl
 
 
 def warp_depth(
-    ref_depth,
-    ref_K,
-    ref_cam_from_world,
-    nbr_depth,
-    nbr_K,
-    nbr_cam_from_world,
+    ref_depth: npt.ArrayLike,
+    ref_K: npt.ArrayLike,
+    ref_cam_from_world: npt.ArrayLike,
+    nbr_depth: npt.ArrayLike,
+    nbr_K: npt.ArrayLike,
+    nbr_cam_from_world: npt.ArrayLike,
     *,
-    interpolation="linear",
-):
+    interpolation: str = "linear",
+) -> tuple[np.ndarray, np.ndarray]:
     """The neighbour's depth gathered at each reference pixel's projection.
 
     Args:
@@ -268,14 +275,14 @@ def _normal_agreement(ref_normal, nbr_normal, R_rel, ws, flag, tau_normal) -> np
 
 
 def consistency_score(
-    ref_depth,
-    ref_K,
-    ref_cam_from_world,
+    ref_depth: npt.ArrayLike,
+    ref_K: npt.ArrayLike,
+    ref_cam_from_world: npt.ArrayLike,
     nbr_depths: Sequence[np.ndarray],
-    nbr_Ks,
-    nbr_cams_from_world,
+    nbr_Ks: npt.ArrayLike,
+    nbr_cams_from_world: npt.ArrayLike,
     *,
-    ref_normal=None,
+    ref_normal: npt.ArrayLike | None = None,
     nbr_normals: Sequence[np.ndarray] | None = None,
     tau: float = 0.01,
     occlusion: float | None = None,
@@ -376,9 +383,9 @@ def _normalise(raw: np.ndarray) -> np.ndarray:
 def consistency_confidence(
     ref_index: int,
     depths: Sequence[np.ndarray] | Mapping[int, np.ndarray],
-    Ks,
-    cam_from_world,
-    neighbours,
+    Ks: npt.ArrayLike,
+    cam_from_world: npt.ArrayLike,
+    neighbours: npt.ArrayLike,
     *,
     normals: Sequence[np.ndarray] | Mapping[int, np.ndarray] | None = None,
     tau: float = 0.01,
@@ -405,11 +412,10 @@ def consistency_confidence(
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
     dims = check_shape("Ks", Ks, "V 3 3")
     check_shape("cam_from_world", cam_from_world, "V 3 4", dims)
-    neighbours = np.asarray(neighbours, dtype=np.int64)
-    check_shape("neighbours", neighbours, "k | V k")
-    if neighbours.ndim == 2:
-        neighbours = neighbours[ref_index]
-    nbrs = [int(n) for n in neighbours if int(n) != ref_index]
+    table = np.asarray(neighbours, dtype=np.int64)
+    check_shape("neighbours", table, "k | V k")
+    row = table[ref_index] if table.ndim == 2 else table
+    nbrs = [int(n) for n in row if int(n) != ref_index]
     raw = consistency_score(
         depths[ref_index],
         Ks[ref_index],

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -265,7 +266,11 @@ def _metrics(pool: _Pool, steps: int) -> tuple[dict, dict | None]:
 
 
 def evaluate_cache(
-    cache_path: Path, priors: list[str], scene_root: Path | None = None, *, steps: int = _STEPS
+    cache_path: str | Path,
+    priors: Sequence[str],
+    scene_root: str | Path | None = None,
+    *,
+    steps: int = _STEPS,
 ) -> EvalReport:
     """Compare priors of a cache with the scene's ground truth, per view and per scene.
 

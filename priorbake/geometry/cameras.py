@@ -9,6 +9,7 @@ P points, ``...`` any batch axes.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from priorbake.checks import as_K, as_size, check_dtype, check_shape
 from priorbake.errors import InputError
@@ -41,7 +42,11 @@ def camera_centers(cam_from_world: np.ndarray) -> np.ndarray:
     return -np.einsum("vji,vj->vi", R, t)
 
 
-def look_at(centre, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(
+    centre: npt.ArrayLike,
+    target: npt.ArrayLike = (0.0, 0.0, 0.0),
+    up: npt.ArrayLike = (0.0, 0.0, 1.0),
+) -> np.ndarray:
     """The OpenCV ``cam_from_world`` of a camera at ``centre`` looking at ``target``.
 
     Image x is ``forward x up`` (right), image y is ``forward x right`` (down),
@@ -56,10 +61,13 @@ def look_at(centre, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
     centre = np.asarray(centre, dtype=np.float64).reshape(3)
     forward = np.asarray(target, dtype=np.float64).reshape(3) - centre
     forward /= np.linalg.norm(forward)
-    right = np.cross(forward, np.asarray(up, dtype=np.float64).reshape(3))
+    up_axis = np.asarray(up, dtype=np.float64).reshape(3)
+    right = np.cross(forward, up_axis)
     norm = np.linalg.norm(right)
     if norm == 0:
-        raise InputError(f"look_at: up {tuple(up)} is parallel to the viewing direction")
+        raise InputError(
+            f"look_at: up {tuple(up_axis.tolist())} is parallel to the viewing direction"
+        )
     right /= norm
     R = np.stack([right, np.cross(forward, right), forward])
     return np.concatenate([R, (-R @ centre)[:, None]], axis=1)

@@ -15,10 +15,15 @@ import hashlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from priorbake.errors import InputError, ShapeError
+
+if TYPE_CHECKING:
+    import onnxruntime as ort
 
 __all__ = [
     "DEVICES",
@@ -127,7 +132,7 @@ def installed_runtimes() -> list[tuple[str, str]]:
     return found
 
 
-def import_onnxruntime():
+def import_onnxruntime() -> ModuleType:
     """The ``onnxruntime`` module, or an :class:`InputError` that says how to install one."""
     try:
         import onnxruntime
@@ -196,7 +201,7 @@ class OnnxModel:
     def __init__(
         self,
         path: Path,
-        session,
+        session: ort.InferenceSession,
         *,
         device: str,
         requested: list[str],

@@ -24,7 +24,7 @@ _COLOURS = [
 
 
 def plot_sparsification(
-    report: EvalReport, path: Path, *, size: tuple[int, int] = (720, 480)
+    report: EvalReport, path: str | Path, *, size: tuple[int, int] = (720, 480)
 ) -> Path:
     """Write a PNG of the sparsification curves: each prior (solid), its oracle
     (dashed) and random (dotted), mean error against the fraction removed.

@@ -12,12 +12,16 @@ import os
 import shutil
 import struct
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, overload
 
 import numpy as np
 
 from priorbake.errors import InputError
 from priorbake.scene.loading import build_scene, find_mask_dir, image_view
 from priorbake.scene.types import Scene
+
+if TYPE_CHECKING:
+    import pycolmap
 
 __all__ = [
     "PINHOLE_MODELS",
@@ -205,7 +209,21 @@ def _check_binary_model(folder: Path) -> dict:
     return found
 
 
-def read_model(folder: str | Path, *, with_arrays: bool = False):
+@overload
+def read_model(
+    folder: str | Path, *, with_arrays: Literal[False] = False
+) -> pycolmap.Reconstruction: ...
+
+
+@overload
+def read_model(
+    folder: str | Path, *, with_arrays: Literal[True]
+) -> tuple[pycolmap.Reconstruction, dict[str, Any] | None]: ...
+
+
+def read_model(
+    folder: str | Path, *, with_arrays: bool = False
+) -> pycolmap.Reconstruction | tuple[pycolmap.Reconstruction, dict[str, Any] | None]:
     """Read a sparse model with pycolmap, turning its failures into one-line InputErrors.
 
     Args:
@@ -240,7 +258,9 @@ def read_model(folder: str | Path, *, with_arrays: bool = False):
     return (rec, arrays) if with_arrays else rec
 
 
-def intrinsics_matrix(camera, model_file: Path, image_dir: Path, sparse_dir: Path) -> np.ndarray:
+def intrinsics_matrix(
+    camera: pycolmap.Camera, model_file: Path, image_dir: Path, sparse_dir: Path
+) -> np.ndarray:
     """K (3, 3) float64 of a pinhole pycolmap camera; a distorted model is refused."""
     name = camera.model.name
     params = np.asarray(camera.params, dtype=np.float64)

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from priorbake.errors import InputError
+from priorbake.scene.types import View
 
 __all__ = [
     "LoadedImage",
@@ -150,7 +151,7 @@ def load_mask(path: str | Path, size: tuple[int, int]) -> np.ndarray:
     return mask
 
 
-def load_image(view) -> LoadedImage:
+def load_image(view: View) -> LoadedImage:
     """Decode a view's image to RGB in [0, 1] with its mask.
 
     An alpha channel is composited on white; when ``view.alpha_mask`` it also
