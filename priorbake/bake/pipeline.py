@@ -468,7 +468,9 @@ def _window_attrs(previous: dict | None, seams: _ContextCheck, names: list[str])
     return {
         "context_views": len(seams.context_views),
         "context_disagreement": {
-            "metric": "median over pixels of |depth as context - depth as written| / depth as written",
+            "metric": (
+                "median over pixels of |depth as context - depth as written| / depth as written"
+            ),
             "views": views,
             "median": float(np.median(values)) if values.size else None,
             "max": float(values.max()) if values.size else None,

@@ -70,7 +70,8 @@ def confidence(
                 progress=lambda done, total: progress.update(task, completed=done, total=total),
             )
     out.print(
-        f"{summary.source} -> {summary.target}: {summary.written} views written, {summary.skipped} already done"
+        f"{summary.source} -> {summary.target}: {summary.written} views written, "
+        f"{summary.skipped} already done"
     )
     for name in summary.missing:
         out.print(f"[yellow]skipped[/] {name}: not done in '{summary.source}'")

@@ -67,7 +67,8 @@ def print_eval(report: EvalReport, per_view: bool) -> None:
         table.add_row(*[escape(c) for c in row])
     out.print(table)
     out.print(
-        "depth: AbsRel, RMSE (scene units), d<1.25; normals: angular error in degrees over the foreground; "
+        "depth: AbsRel, RMSE (scene units), d<1.25; normals: angular error in degrees over the "
+        "foreground; "
         "@C: pixels with C > 0.5; AUSE against the oracle ordering (rnd: a random ordering)"
     )
     for note in report.notes:

@@ -15,7 +15,8 @@ from priorbake.cli.common import out, user_errors
     "fmt",
     type=click.Choice(["cmgs", "nerfstudio", "npy"]),
     required=True,
-    help="cmgs: the authors' trainer (.pt beside images/); nerfstudio: depth .npy + transforms.json + dn-splatter normals; npy: plain arrays + cameras.json.",
+    help="cmgs: the authors' trainer (.pt beside images/); nerfstudio: depth .npy + "
+    "transforms.json + dn-splatter normals; npy: plain arrays + cameras.json.",
 )
 @click.option(
     "--out",
@@ -55,7 +56,8 @@ def export(
     meta = result.metadata
     out.print(f"{fmt}: {len(result)} files for {meta.get('views')} views -> {meta.get('out_dir')}")
     out.print(
-        f"depth from {meta.get('depth_source')} ({meta.get('depth_units')} units), confidence: {meta.get('confidence')}"
+        f"depth from {meta.get('depth_source')} ({meta.get('depth_units')} units), confidence: "
+        f"{meta.get('confidence')}"
     )
     for note in meta.get("notes", []):
         out.print(f"note: {note}")

@@ -112,7 +112,9 @@ def _parameters(
 ):
     return {
         "method": "consistency",
-        "score": "mean over neighbours with evidence of exp(-(rel_err/tau)^2); occluded = no evidence",
+        "score": (
+            "mean over neighbours with evidence of exp(-(rel_err/tau)^2); occluded = no evidence"
+        ),
         "neighbours": int(neighbours),
         "tau": float(tau),
         "occlusion": float(3.0 * tau if occlusion is None else occlusion),
@@ -165,12 +167,14 @@ def iter_consistency(
     if "depth" not in geometry_prior.arrays:
         raise InputError(
             f"{cache.path}: prior '{geometry_prior.name}' has no depth to project; "
-            f"pass --depth-prior with a prior that has aligned depth (the cache has: {', '.join(cache.priors)})"
+            "pass --depth-prior with a prior that has aligned depth (the cache has: "
+            f"{', '.join(cache.priors)})"
         )
     aligned = (geometry_prior.attrs.get("depth") or {}).get("aligned", "none")
     if aligned == "none":
         raise InputError(
-            f"{cache.path}: prior '{geometry_prior.name}' depth is not aligned to scene units, so views "
+            f"{cache.path}: prior '{geometry_prior.name}' depth is not aligned to scene units, so "
+            "views "
             f"cannot be compared; rebake it on a scene with sparse points or poses"
         )
     if use_normals and "normal" not in source.arrays:
@@ -179,7 +183,8 @@ def iter_consistency(
     done_idx = np.flatnonzero(done)
     if len(done_idx) < 2:
         raise InputError(
-            f"{cache.path}: prior '{prior}' has {len(done_idx)} finished views; consistency needs 2 or more"
+            f"{cache.path}: prior '{prior}' has {len(done_idx)} finished views; consistency needs "
+            "2 or more"
         )
     local = view_neighbours(cache.cam_from_world[done_idx], neighbours)
     nbr_of = {int(v): done_idx[row] for v, row in zip(done_idx, local, strict=True)}

@@ -310,12 +310,14 @@ def evaluate_cache(
         source = cache.scene.get("source")
         if not source:
             raise InputError(
-                f"{cache.path}: the cache records no scene folder; pass the scene folder with --scene-root"
+                f"{cache.path}: the cache records no scene folder; pass the scene folder with "
+                "--scene-root"
             )
         scene_root = Path(source)
         if not scene_root.is_dir():
             raise InputError(
-                f"{cache.path}: the scene folder it was baked from ({scene_root}) is gone; pass the scene folder with --scene-root"
+                f"{cache.path}: the scene folder it was baked from ({scene_root}) is gone; pass "
+                "the scene folder with --scene-root"
             )
     scene_root = Path(scene_root)
     report = EvalReport(str(cache.path), str(scene_root), list(priors))
@@ -329,12 +331,14 @@ def evaluate_cache(
         looked = ground_truth_paths(scene_root, cache.names[0])
         tried = ", ".join(str(p.relative_to(scene_root)) for ps in looked.values() for p in ps)
         raise InputError(
-            f"{scene_root}: no ground truth for the cache's views (looked for {tried} and the same for the other "
+            f"{scene_root}: no ground truth for the cache's views (looked for {tried} and the "
+            "same for the other "
             "views); eval needs ground-truth depth or normal maps beside the images"
         )
     if len(gts) < len(cache.names):
         report.notes.append(
-            f"{len(cache.names) - len(gts)} of {len(cache.names)} views have no ground truth and were skipped"
+            f"{len(cache.names) - len(gts)} of {len(cache.names)} views have no ground truth and "
+            "were skipped"
         )
 
     for prior_name in priors:
@@ -357,8 +361,10 @@ def evaluate_cache(
                     "depth" if gt_depth is not None else "normal"
                 ][0]
                 raise InputError(
-                    f"{what}: ground truth is {gt_shape[1]}x{gt_shape[0]} but prior '{prior_name}' stores "
-                    f"{view.name} at {w}x{h}; evaluate a cache baked at the images' resolution (--scale 1)"
+                    f"{what}: ground truth is {gt_shape[1]}x{gt_shape[0]} but prior "
+                    f"'{prior_name}' stores "
+                    f"{view.name} at {w}x{h}; evaluate a cache baked at the images' resolution "
+                    "(--scale 1)"
                 )
             fg = np.isfinite(gt_any) if gt_depth is not None else np.isfinite(gt_any).all(axis=-1)
             row: dict = {"prior": prior_name, "view": view.name, "foreground_pixels": int(fg.sum())}
@@ -410,7 +416,8 @@ def evaluate_cache(
             report.notes.append(f"{prior_name}: {skipped} views not baked yet were skipped")
         if pool.foreground == 0:
             raise InputError(
-                f"{cache.path}: prior '{prior_name}' has no finished view with ground truth; finish the bake first"
+                f"{cache.path}: prior '{prior_name}' has no finished view with ground truth; "
+                "finish the bake first"
             )
         summary, curves = _metrics(pool, steps)
         alignments = sorted({r["alignment"] for r in report.rows if r["prior"] == prior_name})

@@ -65,7 +65,8 @@ def _read_normal_png(path: Path, cam_from_world: np.ndarray | None) -> np.ndarra
         raise InputError(f"{path}: cannot read a colour normal image; check the file")
     if cam_from_world is None:
         raise InputError(
-            f"{path}: world-space normals need the view's camera to be converted; pass cam_from_world"
+            f"{path}: world-space normals need the view's camera to be converted; pass "
+            "cam_from_world"
         )
     scale = float(np.iinfo(img.dtype.name).max) if np.issubdtype(img.dtype, np.integer) else 1.0
     rgb = img[..., 2::-1].astype(np.float64) / scale
@@ -110,7 +111,8 @@ def read_ground_truth(
         normal = orient_normals(normal, K)
     if depth is not None and normal is not None and depth.shape != normal.shape[:2]:
         raise InputError(
-            f"{paths['depth'][0]}: ground-truth depth is {depth.shape[1]}x{depth.shape[0]} but the normals are "
+            f"{paths['depth'][0]}: ground-truth depth is {depth.shape[1]}x{depth.shape[0]} but "
+            "the normals are "
             f"{normal.shape[1]}x{normal.shape[0]}; regenerate the ground truth"
         )
     return depth, normal

@@ -179,7 +179,8 @@ def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, n
     sv_src = np.linalg.svd(sc, compute_uv=False)
     if var_s <= 0 or sv_src[1] <= 1e-9 * sv_src[0] or D[1] <= 1e-12 * max(D[0], 1e-300):
         raise InputError(
-            "Sim(3) fit: the points are collinear or coincident; need 3 or more points spanning a plane"
+            "Sim(3) fit: the points are collinear or coincident; need 3 or more points spanning a "
+            "plane"
         )
     S = np.eye(3)
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:

@@ -298,7 +298,8 @@ def _load_proto(path: Path):
         ) from None
     except Exception as exc:  # noqa: BLE001 - anything the parser refuses is "not ONNX" to the user
         raise InputError(
-            f"{path} is not an ONNX model: {type(exc).__name__}: {exc}; pass the .onnx file with --weights"
+            f"{path} is not an ONNX model: {type(exc).__name__}: {exc}; pass the .onnx file with "
+            "--weights"
         ) from None
     if proto.ir_version <= 0 or not proto.HasField("graph") or not proto.graph.node:
         raise InputError(
@@ -359,7 +360,8 @@ def _check_external(path: Path, refs: dict[str, int]) -> list[Path]:
 def _check_exists(path: Path) -> None:
     if not path.is_file():
         raise InputError(
-            f"weights not found: {path}; put the ONNX file there or pass --weights (see `priorbake models --guide`)"
+            f"weights not found: {path}; put the ONNX file there or pass --weights (see "
+            "`priorbake models --guide`)"
         )
 
 
@@ -510,7 +512,8 @@ def check_contract(
                 bad.append(f"dtype {np.dtype(info.dtype).name}")
             if bad:
                 problems.append(
-                    f"{side} {spec.role}: expected {spec.describe()}; {name} has {' and '.join(bad)}"
+                    f"{side} {spec.role}: expected {spec.describe()}; {name} has "
+                    f"{' and '.join(bad)}"
                 )
                 continue
             found[spec.role] = name

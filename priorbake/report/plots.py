@@ -100,7 +100,10 @@ def plot_sparsification(
         polyline(c["fractions"], c["oracle"], colour, "dashed")
         polyline(c["fractions"], c["curve"], colour, "solid")
         s = report.summary.get(name, {})
-        label = f"{name}: AUSE {s.get('ause', math.nan):.4f} (random {s.get('ause_random', math.nan):.4f})"
+        label = (
+            f"{name}: AUSE {s.get('ause', math.nan):.4f} "
+            f"(random {s.get('ause_random', math.nan):.4f})"
+        )
         ly = legend_top + 18 * k
         cv2.line(img, (x1 - 330, ly - 4), (x1 - 305, ly - 4), colour, 2)
         cv2.putText(img, label, (x1 - 300, ly), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)

@@ -82,13 +82,15 @@ def blender_intrinsics(meta: dict, frame: dict, size: tuple[int, int], source: P
     if fl_x is None and angle_x is not None:
         if not 0 < angle_x < math.pi:
             raise InputError(
-                f"{source}: camera_angle_x={angle_x} is not an angle in (0, pi) radians; fix the file"
+                f"{source}: camera_angle_x={angle_x} is not an angle in (0, pi) radians; fix the "
+                "file"
             )
         fl_x = 0.5 * w / math.tan(0.5 * angle_x)
     if fl_y is None and angle_y is not None:
         if not 0 < angle_y < math.pi:
             raise InputError(
-                f"{source}: camera_angle_y={angle_y} is not an angle in (0, pi) radians; fix the file"
+                f"{source}: camera_angle_y={angle_y} is not an angle in (0, pi) radians; fix the "
+                "file"
             )
         fl_y = 0.5 * h / math.tan(0.5 * angle_y)
     if fl_x is None and fl_y is None:
@@ -144,7 +146,8 @@ def load_blender(
         found = sorted(p.name for p in root.glob("transforms_*.json"))
         hint = f"splits here: {', '.join(found)}" if found else "no transforms_*.json here"
         raise InputError(
-            f"{source}: transforms file for split '{split}' not found ({hint}); pass --split or fix --scene"
+            f"{source}: transforms file for split '{split}' not found ({hint}); pass --split or "
+            "fix --scene"
         )
     try:
         meta = json.loads(source.read_text(encoding="utf-8"))
@@ -168,11 +171,13 @@ def load_blender(
             c2w = np.asarray(frame["transform_matrix"], dtype=np.float64)
         except (TypeError, ValueError):
             raise InputError(
-                f"{source}: frame {index} has a transform_matrix that is not a 4x4 matrix; fix the file"
+                f"{source}: frame {index} has a transform_matrix that is not a 4x4 matrix; fix "
+                "the file"
             ) from None
         if c2w.shape not in ((4, 4), (3, 4)) or not np.all(np.isfinite(c2w)):
             raise InputError(
-                f"{source}: frame {index} has a transform_matrix that is not a finite 4x4 matrix; fix the file"
+                f"{source}: frame {index} has a transform_matrix that is not a finite 4x4 matrix; "
+                "fix the file"
             )
         image_path = _frame_image(root, str(frame["file_path"]), source)
         if "w" in meta and "h" in meta and "w" not in frame:

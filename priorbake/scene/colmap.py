@@ -270,7 +270,8 @@ def intrinsics_matrix(
     )
     if not undistorted:
         raise InputError(
-            f"{model_file}: camera {camera.camera_id} uses the distorted model {name}; undistort the scene "
+            f"{model_file}: camera {camera.camera_id} uses the distorted model {name}; undistort "
+            "the scene "
             f"with `colmap image_undistorter --image_path {image_dir} --input_path {sparse_dir} "
             "--output_path OUT --output_type COLMAP` and use OUT, or pass --undistort"
         )
@@ -380,7 +381,8 @@ def load_colmap(
     sparse_dir = find_sparse_model(root)
     if sparse_dir is None:
         raise InputError(
-            f"{root}: no sparse model (looked for sparse/0 and sparse with cameras, images and points3D "
+            f"{root}: no sparse model (looked for sparse/0 and sparse with cameras, images and "
+            "points3D "
             "as .bin or .txt); run COLMAP's mapper or copy the model there"
         )
     image_dir = root / "images"
@@ -396,13 +398,15 @@ def load_colmap(
         extras["undistorted_from"] = str(sparse_dir)
         if mask_dir is not None:
             extras.setdefault("warnings", []).append(
-                f"{mask_dir}: masks are not undistorted and were not used; undistort them like the images"
+                f"{mask_dir}: masks are not undistorted and were not used; undistort them like "
+                "the images"
             )
             mask_dir = None
         found = find_sparse_model(undistorted)
         if found is None:
             raise InputError(
-                f"{undistorted}: the undistortion wrote no sparse model; delete the folder and rerun"
+                f"{undistorted}: the undistortion wrote no sparse model; delete the folder and "
+                "rerun"
             )
         sparse_dir = found
         image_dir = undistorted / "images"

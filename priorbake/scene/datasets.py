@@ -104,6 +104,7 @@ def detect_layout(root: str | Path, dataset: str | None = None) -> str:
         # An incomplete model folder: the COLMAP loader says what is missing.
         return _COLMAP_LAYOUTS.get(key or "", "colmap")
     raise InputError(
-        f"{root}: not a scene folder (looked for transforms_*.json, sparse/0 or sparse with a COLMAP model, "
+        f"{root}: not a scene folder (looked for transforms_*.json, sparse/0 or sparse with a "
+        "COLMAP model, "
         "and cameras.npz); point --scene at a scene folder"
     )

@@ -103,7 +103,8 @@ def decode_image(path: str | Path) -> np.ndarray:
             image = image[:, :, [2, 1, 0, 3]]
         else:
             raise InputError(
-                f"{path}: unsupported image with {image.shape[2]} channels; convert it to RGB or RGBA"
+                f"{path}: unsupported image with {image.shape[2]} channels; convert it to RGB or "
+                "RGBA"
             )
     return np.ascontiguousarray(image)
 
@@ -116,7 +117,8 @@ def _to_unit_float(image: np.ndarray, path: Path) -> np.ndarray:
     if image.dtype in (np.float32, np.float64):
         return np.clip(np.nan_to_num(image.astype(np.float32), nan=0.0), 0.0, 1.0)
     raise InputError(
-        f"{path}: unsupported image sample type {image.dtype}; convert it to 8- or 16-bit PNG or JPEG"
+        f"{path}: unsupported image sample type {image.dtype}; convert it to 8- or 16-bit PNG or "
+        "JPEG"
     )
 
 

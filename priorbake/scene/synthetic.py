@@ -62,7 +62,8 @@ _GROUND_HALF = 2.8
 _TARGET = np.array([0.0, 0.0, 0.35])
 _LIGHT = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
 
-#: Each shape of the demo world's base colour (RGB) and texture offset, in :data:`DEMO_WORLD`'s order.
+#: Each shape of the demo world's base colour (RGB) and texture offset, in
+#: :data:`DEMO_WORLD`'s order.
 _LOOKS = (
     ((0.85, 0.8, 0.75), 0.0),
     ((0.95, 0.55, 0.35), 11.0),
@@ -296,7 +297,8 @@ DEMO_WORLD: tuple[Shape, ...] = (
     Cylinder((0.15, 0.9), 0.38, (0.0, 1.0)),
 )
 
-#: A shape's intersection: (origin, dirs, shape) -> (t (N,), outward normal (N, 3) or (3,)) per surface.
+#: A shape's intersection: (origin, dirs, shape) -> per surface, (t (N,), outward
+#: normal (N, 3) or (3,)).
 _Hits = Callable[[np.ndarray, np.ndarray, Any], Iterator[tuple[np.ndarray, np.ndarray]]]
 _HITS: dict[type, _Hits] = {Ground: _ground, Sphere: _sphere, Box: _box, Cylinder: _cylinder}
 
@@ -381,7 +383,8 @@ def render_view(
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
     if K.shape != (3, 3) or cam_from_world.shape != (3, 4):
         raise ValueError(
-            f"render_view: expected K (3, 3) and cam_from_world (3, 4), got {K.shape} and {cam_from_world.shape}"
+            f"render_view: expected K (3, 3) and cam_from_world (3, 4), got {K.shape} and "
+            f"{cam_from_world.shape}"
         )
     R = cam_from_world[:, :3]
     centre = -R.T @ cam_from_world[:, 3]
@@ -570,7 +573,9 @@ def generate_scene(
         "world": "z up, ground z = 0",
         "ground_truth": {
             "depth": "depth_gt/<stem>.npy (H, W) float32 z-depth, NaN where no surface",
-            "normal": "normal_gt/<stem>.npy (H, W, 3) float32 OpenCV camera frame, facing the camera",
+            "normal": (
+                "normal_gt/<stem>.npy (H, W, 3) float32 OpenCV camera frame, facing the camera"
+            ),
             "mask": "mask/<stem>.png 255 where a surface is seen",
         },
     }

@@ -182,7 +182,8 @@ def load_spec(spec: str | Path) -> ModelSpec:
         if text not in builtin_specs():
             raise InputError(
                 f"unknown model {text!r}: built-in specs are {', '.join(builtin_specs())}; "
-                f"for another model pass its spec file with --spec FILE (see `priorbake models --guide`)"
+                "for another model pass its spec file with --spec FILE (see `priorbake models "
+                "--guide`)"
             )
         raw = (_specs_dir() / f"{text}.toml").read_bytes()
         return parse_spec(raw, source=text)
@@ -236,7 +237,8 @@ def parse_spec(raw: bytes | str | dict, source: str = "<spec>") -> ModelSpec:
     if given not in (["width", "height"], ["long_side"], ["short_side"]):
         fail(
             "input.size",
-            f"give exactly one of width and height, long_side, short_side (got {', '.join(given) or 'none'})",
+            "give exactly one of width and height, long_side, short_side (got "
+            f"{', '.join(given) or 'none'})",
         )
     lo, hi = inp.get("range", [0, 1])
     if not lo < hi:
@@ -364,7 +366,8 @@ class SpecModel(PriorModel[SpecPass]):
         if extra:
             raise InputError(
                 f"{session.path} needs inputs the {spec.name} spec does not feed: "
-                f"{describe_tensors({n: session.inputs[n] for n in extra})}; export it with one image input"
+                f"{describe_tensors({n: session.inputs[n] for n in extra})}; export it with one "
+                "image input"
             )
         if spec.policy.layout == "nchw":
             batch, chans, h, w = image.shape
@@ -372,7 +375,8 @@ class SpecModel(PriorModel[SpecPass]):
             batch, h, w, chans = image.shape
         if isinstance(chans, int) and chans != 3:
             raise InputError(
-                f"{session.path}: input {image.describe()} has {chans} channels where the {spec.name} "
+                f"{session.path}: input {image.describe()} has {chans} channels where the "
+                f"{spec.name} "
                 f"spec ({spec.policy.layout}) feeds 3; fix input.layout in the spec or the export"
             )
         if isinstance(batch, int) and batch != 1:

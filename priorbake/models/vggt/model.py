@@ -199,7 +199,8 @@ def input_layout(
         raise InputError(f"preprocess {preprocess!r} is not one of {', '.join(PREPROCESS_MODES)}")
     if preprocess == "crop" and height is not None:
         raise InputError(
-            f"preprocess 'crop' needs an export with a dynamic height; {path} has input_images {dims}: "
+            f"preprocess 'crop' needs an export with a dynamic height; {path} has input_images "
+            f"{dims}: "
             f"use 'pad'"
         )
     return preprocess, frames
