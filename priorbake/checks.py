@@ -1,8 +1,8 @@
 """Argument checks, declared like kornia's ``KORNIA_CHECK_SHAPE``: one message template for all.
 
 A shape is a string of axes: digits are exact sizes, names (``V``, ``H``, ``W``, ``N``...) are
-sizes that must agree wherever the same name appears, ``...`` is any number of leading batch
-axes, and ``|`` separates alternatives::
+sizes that must agree wherever the same name appears, ``?`` is any size, ``...`` is any number
+of leading batch axes, and ``|`` separates alternatives::
 
     dims = check_shape("gt", gt, "H W")             # binds H and W
     check_shape("pred", pred, "H W", dims)          # the same H and W as gt
@@ -34,6 +34,8 @@ __all__ = [
     "check_dtype",
     "check_shape",
     "expected",
+    "require_float",
+    "require_shape",
 ]
 
 #: Sizes bound by earlier checks: an axis name to its size, ``"..."`` to the batch axes.
@@ -71,6 +73,8 @@ def _match(axes: list[str], shape: tuple[int, ...], dims: Dims) -> Dims | None:
         if axis.isdigit():
             if int(axis) != size:
                 return None
+        elif axis == "?":
+            continue
         elif bound.setdefault(axis, dims.get(axis, size)) != size:
             return None
     return bound
@@ -183,6 +187,21 @@ def check_arrays(
         if dtype is not None:
             check_dtype(name, a, dtype)
     return dims
+
+
+def require_shape(name: str, a: Any, *expected: tuple[int | None, ...]) -> None:
+    """:func:`check_shape` with shapes as tuples, None for any size (``(None, 3)`` is ``"? 3"``).
+
+    Kept for code written against the tuple form; new code declares named axes with
+    :func:`check_shape`.
+    """
+    spec = " | ".join(" ".join("?" if d is None else str(int(d)) for d in e) for e in expected)
+    check_shape(name, a, spec)
+
+
+def require_float(name: str, a: Any) -> None:
+    """``check_dtype(name, a, "floating")``."""
+    check_dtype(name, a, "floating")
 
 
 def as_K(K: npt.ArrayLike, name: str = "K") -> np.ndarray:

@@ -99,3 +99,19 @@ def test_as_size():
         _message(as_size, "size", (0, 3)) == "size: expected positive (width, height), got (0, 3)"
     )
     assert _message(as_size, "size", 5) == "size: expected (width, height), got 5"
+
+
+def test_tuple_form_and_wildcards():
+    from priorbake.checks import require_float, require_shape
+
+    check_shape("x", np.zeros((2, 3)), "? ?")  # ? binds nothing: the sizes may differ
+    require_shape("normal", np.zeros((4, 5, 3)), (None, None, 3))
+    assert _message(require_shape, "normal", np.zeros((4, 5)), (None, None, 3)) == (
+        "normal: expected shape (?, ?, 3), got (4, 5)"
+    )
+    assert _message(require_shape, "P", np.zeros((2, 2)), (3, 4), (4, 4)) == (
+        "P: expected shape (3, 4) or (4, 4), got (2, 2)"
+    )
+    assert _message(require_float, "d", np.zeros(2, np.int64)) == (
+        "d: expected a floating dtype, got int64"
+    )
