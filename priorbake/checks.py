@@ -34,8 +34,6 @@ __all__ = [
     "check_dtype",
     "check_shape",
     "expected",
-    "require_float",
-    "require_shape",
 ]
 
 #: Sizes bound by earlier checks: an axis name to its size, ``"..."`` to the batch axes.
@@ -187,21 +185,6 @@ def check_arrays(
         if dtype is not None:
             check_dtype(name, a, dtype)
     return dims
-
-
-def require_shape(name: str, a: Any, *expected: tuple[int | None, ...]) -> None:
-    """:func:`check_shape` with shapes as tuples, None for any size (``(None, 3)`` is ``"? 3"``).
-
-    Kept for code written against the tuple form; new code declares named axes with
-    :func:`check_shape`.
-    """
-    spec = " | ".join(" ".join("?" if d is None else str(int(d)) for d in e) for e in expected)
-    check_shape(name, a, spec)
-
-
-def require_float(name: str, a: Any) -> None:
-    """``check_dtype(name, a, "floating")``."""
-    check_dtype(name, a, "floating")
 
 
 def as_K(K: npt.ArrayLike, name: str = "K") -> np.ndarray:
