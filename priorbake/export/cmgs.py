@@ -23,6 +23,7 @@ exports its consistency confidence (the ``<prior>+consistency`` group that
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -154,8 +155,8 @@ def plan_cmgs(ctx: ExportContext) -> Plan:
 
     plan: Plan = []
     for i, stem in stems.items():
-        plan.append((depth_dir / f"{stem}_depth.pt", lambda i=i: save(i, 0)))
-        plan.append((conf_dir / f"{stem}_conf.pt", lambda i=i: save(i, 1)))
+        plan.append((depth_dir / f"{stem}_depth.pt", partial(save, i, 0)))
+        plan.append((conf_dir / f"{stem}_conf.pt", partial(save, i, 1)))
     return plan
 
 

@@ -9,15 +9,19 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from priorbake.checks import check_dtype, check_shape
 from priorbake.errors import InputError
+
+if TYPE_CHECKING:
+    from priorbake.cache.reader import Cache, Prior, PriorView
 
 __all__ = [
     "BLENDER_LAYOUTS",
@@ -51,7 +55,7 @@ class ExportResult(list):
     views (exported), skipped (names of views not done), notes (one line per fact).
     """
 
-    def __init__(self, paths, metadata: dict):
+    def __init__(self, paths: Iterable[Path], metadata: dict):
         super().__init__(paths)
         self.metadata = metadata
 
@@ -72,8 +76,8 @@ class ExportContext:
         notes: one line per fact, shown by the CLI.
     """
 
-    cache: object
-    prior: object
+    cache: Cache
+    prior: Prior
     requested: str
     out_dir: Path
     scene_root: Path
@@ -91,13 +95,13 @@ class ExportContext:
 class Views:
     """One view's maps at a time (the plan is made up front, the maps read when written)."""
 
-    def __init__(self, prior):
+    def __init__(self, prior: Prior) -> None:
         self.prior = prior
-        self.index = None
-        self.view = None
+        self.index: int | None = None
+        self.view: PriorView | None = None
 
-    def __call__(self, index: int):
-        if self.index != index:
+    def __call__(self, index: int) -> PriorView:
+        if self.view is None or self.index != index:
             self.view = self.prior[index]
             self.index = index
         return self.view
@@ -130,7 +134,9 @@ def require_scene_depth(ctx: ExportContext, fmt: str) -> None:
             )
 
 
-def unique_stems(names: list[str], indices, stem_of: Callable[[str], str]) -> dict[int, str]:
+def unique_stems(
+    names: list[str], indices: Iterable[int], stem_of: Callable[[str], str]
+) -> dict[int, str]:
     """``{view index: file stem}``, refusing two views whose files would collide."""
     stems = {int(i): stem_of(names[i]) for i in indices}
     seen: dict[str, int] = {}

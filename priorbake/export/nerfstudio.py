@@ -44,7 +44,10 @@ import json
 import os
 import re
 import shutil
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -245,23 +248,32 @@ def plan_nerfstudio(ctx: ExportContext) -> Plan:
         plan.append(
             (
                 out_dir / "depths" / f"{stem}.npy",
-                lambda i=i: _depth_writer(views(i), min_confidence),
+                partial(_on_view, _depth_writer, views, i, min_confidence),
             )
         )
         if "confidence" in prior.arrays:
             plan.append(
-                (out_dir / "confidences" / f"{stem}.npy", lambda i=i: _confidence_writer(views(i)))
+                (
+                    out_dir / "confidences" / f"{stem}.npy",
+                    partial(_on_view, _confidence_writer, views, i),
+                )
             )
         if has_normal:
             plan.append(
-                (out_dir / NORMALS_DIR / f"{stem}.png", lambda i=i: _normal_writer(views(i), 0))
+                (
+                    out_dir / NORMALS_DIR / f"{stem}.png",
+                    partial(_on_view, _normal_writer, views, i, 0),
+                )
             )
             plan.append(
-                (out_dir / "normal_masks" / f"{stem}.png", lambda i=i: _normal_writer(views(i), 1))
+                (
+                    out_dir / "normal_masks" / f"{stem}.png",
+                    partial(_on_view, _normal_writer, views, i, 1),
+                )
             )
         meta["frames"].append(frame)
     for link, target in links:
-        plan.append((link, lambda target=target: _link_writer(target)))
+        plan.append((link, partial(_link_writer, target)))
     plan.append((out_dir / PLY_NAME, lambda: _ply_writer(ctx)))
     plan.append((out_dir / "transforms.json", lambda: save_json(meta)))
     return plan
@@ -301,6 +313,13 @@ def _scene_depth(view, min_confidence: float) -> np.ndarray:
     if view.confidence is not None and min_confidence > 0:
         keep &= np.nan_to_num(view.confidence, nan=0.0) >= min_confidence
     return np.where(keep, depth / DEPTH_UNIT_SCALE, 0.0).astype(np.float32)
+
+
+def _on_view(
+    writer: Callable[..., Callable[[Path], None]], views: Views, index: int, *args: Any
+) -> Callable[[Path], None]:
+    """``writer(views(index), *args)``: the view is read when its file is written."""
+    return writer(views(index), *args)
 
 
 def _depth_writer(view, min_confidence: float):

@@ -11,6 +11,8 @@ its name. Default ``out_dir``: ``<scene>/priorbake_npy/<prior>``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 from priorbake.export.common import ExportContext, Plan, Views, save_json, save_npy, unique_stems
@@ -34,7 +36,7 @@ def plan_npy(ctx: ExportContext) -> Plan:
             plan.append(
                 (
                     ctx.out_dir / files[name],
-                    lambda i=i, name=name: save_npy(getattr(views(i), name)),
+                    partial(_map_writer, views, i, name),
                 )
             )
         records.append(
@@ -68,3 +70,8 @@ def plan_npy(ctx: ExportContext) -> Plan:
     }
     plan.append((ctx.out_dir / "cameras.json", lambda: save_json(doc)))
     return plan
+
+
+def _map_writer(views: Views, index: int, name: str) -> Callable[[Path], None]:
+    """``save_npy`` of one map of one view, read when its file is written."""
+    return save_npy(getattr(views(index), name))

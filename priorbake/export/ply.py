@@ -12,6 +12,7 @@ MeshLab and nerfstudio's ``_load_3D_points`` read.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -20,6 +21,9 @@ from priorbake.checks import check_shape
 from priorbake.errors import InputError
 from priorbake.export.common import ExportContext, Plan, Views, require_scene_depth
 from priorbake.geometry.cameras import backproject
+
+if TYPE_CHECKING:
+    from priorbake.cache.reader import PriorView
 
 __all__ = [
     "DEFAULT_MIN_CONFIDENCE",
@@ -32,19 +36,18 @@ __all__ = [
 ]
 
 DEFAULT_MIN_CONFIDENCE = 0.5
-_PLY_DTYPE = np.dtype(
-    [
-        ("x", "<f4"),
-        ("y", "<f4"),
-        ("z", "<f4"),
-        ("nx", "<f4"),
-        ("ny", "<f4"),
-        ("nz", "<f4"),
-        ("red", "u1"),
-        ("green", "u1"),
-        ("blue", "u1"),
-    ]
+_PLY_FIELDS = (
+    ("x", "<f4"),
+    ("y", "<f4"),
+    ("z", "<f4"),
+    ("nx", "<f4"),
+    ("ny", "<f4"),
+    ("nz", "<f4"),
+    ("red", "u1"),
+    ("green", "u1"),
+    ("blue", "u1"),
 )
+_PLY_DTYPE = np.dtype(list(_PLY_FIELDS))
 
 
 def write_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray) -> None:
@@ -71,7 +74,7 @@ def write_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray, normals: np.nd
             f"element vertex {len(xyz)}",
             *(
                 f"property {'float' if _PLY_DTYPE[n].kind == 'f' else 'uchar'} {n}"
-                for n in _PLY_DTYPE.names
+                for n, _ in _PLY_FIELDS
             ),
             "end_header",
         ]
@@ -108,7 +111,7 @@ def view_image(ctx: ExportContext, index: int, size: tuple[int, int]) -> np.ndar
 
 
 def prior_points(
-    view, image: np.ndarray | None, min_confidence: float
+    view: PriorView, image: np.ndarray | None, min_confidence: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One view's confident pixels as world points.
 
@@ -137,7 +140,9 @@ def prior_points(
     return xyz, rgb, normals
 
 
-def voxel_average(xyz, rgb, normals, voxel_size: float):
+def voxel_average(
+    xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray, voxel_size: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Average the points, colours and normals that fall in one voxel of ``voxel_size``."""
     if not voxel_size > 0:
         raise InputError(f"--voxel-size: expected a positive size, got {voxel_size}")
@@ -158,14 +163,17 @@ def voxel_average(xyz, rgb, normals, voxel_size: float):
     return mean(xyz), np.clip(np.rint(mean(rgb)), 0, 255).astype(np.uint8), n.astype(np.float32)
 
 
-def fuse_points(ctx: ExportContext, min_confidence: float, voxel_size: float | None = None):
+def fuse_points(
+    ctx: ExportContext, min_confidence: float, voxel_size: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All done views' confident points: (xyz, rgb, normals) as :func:`prior_points` gives them."""
     views = Views(ctx.prior)
     parts = []
     missing = 0
     for i in ctx.done:
         view = views(i)
-        image = view_image(ctx, i, view.size)
+        width, height = view.size
+        image = view_image(ctx, i, (width, height))
         missing += image is None
         parts.append(prior_points(view, image, min_confidence))
     if missing:
