@@ -39,10 +39,10 @@ def overhead(tmp: Path, views: int) -> dict:
     weights = tmp / "standin.onnx"
     conv_standin(weights)
     scene = load_scene(str(tmp / "scene"))
-    with load_model("depth-anything-v2", weights=weights) as model:
-        started = time.perf_counter()
-        summary = bake(scene, model, tmp / "cache.zarr")
-        wall = time.perf_counter() - started
+    model = load_model("depth-anything-v2", weights=weights)
+    started = time.perf_counter()
+    summary = bake(scene, model, tmp / "cache.zarr")
+    wall = time.perf_counter() - started
     return {
         "views": views,
         "wall_s": wall,
@@ -61,8 +61,7 @@ from priorbake.models.registry import load_model
 from priorbake.scene import load_scene
 tmp = Path({str(tmp)!r})
 scene = load_scene(str(tmp / "scene{views}"))
-with load_model("depth-anything-v2", weights=tmp / "da2.onnx") as model:
-    s = bake(scene, model, tmp / "c{views}.zarr")
+s = bake(scene, load_model("depth-anything-v2", weights=tmp / "da2.onnx"), tmp / "c{views}.zarr")
 # VmHWM is this process's own peak; ru_maxrss would include the parent's at fork.
 hwm = [line for line in open("/proc/self/status") if line.startswith("VmHWM")][0]
 print(json.dumps({{"views": {views}, "written": s.written, "peak_kib": int(hwm.split()[1])}}))

@@ -45,11 +45,11 @@ def overhead(
     weights = tmp / "vggt.onnx"
     vggt_model(weights, work_layers=layers, work_channels=channels)
     scene = load_scene(str(tmp / "scene"))
-    with VGGTModel.load(weights, "cpu", max_frames=max_frames) as model:
-        passes = len(model.plan(scene))
-        started = time.perf_counter()
-        summary = bake(scene, model, tmp / "cache.zarr")
-        wall = time.perf_counter() - started
+    model = VGGTModel.load(weights, "cpu", max_frames=max_frames)
+    passes = len(model.plan(scene))
+    started = time.perf_counter()
+    summary = bake(scene, model, tmp / "cache.zarr")
+    wall = time.perf_counter() - started
     assert summary.written == views and not summary.failed, summary
     return {
         "views": views,

@@ -239,16 +239,16 @@ class _Writer(threading.Thread):
                 note = f"no per-pass similarity to fall back on: {similarity}"
                 if note not in self.summary.notes:
                     self.summary.notes.append(note)
-            if self.seams is not None and out.method != "none" and out.depth is not None:
+            if self.seams is not None and out.method != "none":
                 self.seams.own(i, out.depth)
             self.normal_sources["model" if pred.normal is not None else "depth"] += 1
             self.summary.written += 1
             if self.progress is not None:
                 self.progress(1)
         if self.seams is not None:
-            self._check_context(self.seams, batch, result, masks, similarity)
+            self._check_context(batch, result, masks, similarity)
 
-    def _check_context(self, seams: _ContextCheck, batch, result, masks, similarity) -> None:
+    def _check_context(self, batch, result, masks, similarity) -> None:
         for j in batch.run:
             pred = result.predictions.get(j)
             if j in batch.write or pred is None or pred.depth_model is None:
@@ -264,7 +264,7 @@ class _Writer(threading.Thread):
                 similarity,
             )
             if method != "none":
-                seams.context(j, depth)
+                self.seams.context(j, depth)
 
 
 def bake(

@@ -20,6 +20,7 @@ from priorbake.resources import schema
 __all__ = [
     "ARRAY_DTYPES",
     "FORMAT",
+    "PRIOR_ARRAYS",
     "READABLE_MAJORS",
     "VERSION",
     "check_version",
@@ -34,7 +35,16 @@ VERSION = "1.0"
 #: Major versions this priorbake reads (older ones need a migration in migrate.py).
 READABLE_MAJORS = (1,)
 
-#: Per-view arrays of a prior group and their dtypes.
+#: Per-view arrays of a prior group: dtype and trailing shape after (N, H, W).
+PRIOR_ARRAYS = (
+    "depth",
+    "depth_model",
+    "confidence",
+    "confidence_raw",
+    "normal",
+    "alignment",
+    "done",
+)
 ARRAY_DTYPES = {
     "depth": "float32",
     "depth_model": "float32",

@@ -25,9 +25,7 @@ from priorbake.errors import InputError
 )
 @click.option("--prior", "priors", multiple=True, help="Only these priors (repeatable).")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-def inspect(
-    cache_path: str, validate: bool, preview: str | None, priors: tuple[str, ...], as_json: bool
-) -> None:
+def inspect(cache_path, validate, preview, priors, as_json):
     """Report what a cache holds."""
     from priorbake.cache.reader import open_cache
     from priorbake.report.inspection import inspect_cache
@@ -39,8 +37,7 @@ def inspect(
             missing = [p for p in priors if p not in report["priors"]]
             if missing:
                 raise InputError(
-                    f"--prior {missing[0]}: not in {cache_path} (it has: "
-                    f"{', '.join(report['priors']) or 'none'})"
+                    f"--prior {missing[0]}: not in {cache_path} (it has: {', '.join(report['priors']) or 'none'})"
                 )
             report["priors"] = {k: v for k, v in report["priors"].items() if k in priors}
         if preview:
@@ -64,20 +61,17 @@ def _fmt(x, digits=4) -> str:
 def print_report(report: dict) -> None:
     scene = report["scene"]
     out.print(
-        f"[bold]{report['path']}[/]  ({report['format']['name']} {report['format']['version']}, "
-        f"written by priorbake {report['writer']['version']})"
+        f"[bold]{report['path']}[/]  ({report['format']['name']} {report['format']['version']}, written by priorbake {report['writer']['version']})"
     )
     out.print(
         f"scene {scene['id']} ({scene['layout']}) from {scene['source']}: {report['views']} views, "
-        f"{report['size_range']['width'][1]}x{report['size_range']['height'][1]} max, scale "
-        f"{scene['scale']}, sparse points: {scene.get('has_sparse')}"
+        f"{report['size_range']['width'][1]}x{report['size_range']['height'][1]} max, scale {scene['scale']}, sparse points: {scene.get('has_sparse')}"
     )
     if not report["priors"]:
         out.print("no priors yet")
     for name, p in report["priors"].items():
         out.print(
-            f"\n[bold]{name}[/]: {p['model']} ({p['kind']}), {p['done']}/{p['total']} views done, "
-            f"{p['status']}"
+            f"\n[bold]{name}[/]: {p['model']} ({p['kind']}), {p['done']}/{p['total']} views done, {p['status']}"
         )
         w = p["weights"]
         out.print(
@@ -108,25 +102,22 @@ def print_report(report: dict) -> None:
             c = p["confidence"]
             derived = p["confidence_attrs"].get("derived")
             out.print(
-                f"  confidence: mean {c['mean']:.3f}, {100 * c['fraction_above_0.5']:.1f}% above "
-                "0.5" + (f" (derived: {derived.get('method')})" if derived else "")
+                f"  confidence: mean {c['mean']:.3f}, {100 * c['fraction_above_0.5']:.1f}% above 0.5"
+                + (f" (derived: {derived.get('method')})" if derived else "")
             )
         a = p["alignment"]
         if d["aligned"] == "native":
             out.print("  alignment: none needed (the model's depth is in scene units)")
         elif d["kind"] != "none":
             out.print(
-                f"  alignment: {a['aligned_views']} views aligned, rmse median "
-                f"{_fmt(a['rmse_median'])} max {_fmt(a['rmse_max'])} (scene units)"
+                f"  alignment: {a['aligned_views']} views aligned, rmse median {_fmt(a['rmse_median'])} max {_fmt(a['rmse_max'])} (scene units)"
             )
         if p.get("windows"):
             w = p["windows"]
             seams = w["context_disagreement"]
             out.print(
-                f"  windows: {w['context_views']} views also run as context; their aligned depth "
-                "there differs from "
-                f"the written one by {_fmt(seams['median'], 3)} median, {_fmt(seams['max'], 3)} "
-                "max (relative, "
+                f"  windows: {w['context_views']} views also run as context; their aligned depth there differs from "
+                f"the written one by {_fmt(seams['median'], 3)} median, {_fmt(seams['max'], 3)} max (relative, "
                 f"{len(seams['views'])} views compared)"
             )
         for view, reason in p["failed"].items():

@@ -12,7 +12,7 @@ from priorbake.cli.common import out, user_errors
 @click.command()
 @click.argument("cache_path", type=click.Path())
 @click.option("--prior", "prior_name", required=True, help="The prior group to check.")
-def status(cache_path: str, prior_name: str) -> None:
+def status(cache_path, prior_name):
     """Exit 0 when PRIOR is complete in CACHE_PATH, 1 when it is partial or absent (for Makefiles)."""
     from priorbake.cache.reader import open_cache
 
