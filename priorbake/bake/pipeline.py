@@ -462,15 +462,13 @@ def _finish_attrs(
 
 def _window_attrs(previous: dict | None, seams: _ContextCheck, names: list[str]) -> dict:
     views = dict((previous or {}).get("context_disagreement", {}).get("views", {}))
-    for i, per_view in seams.results.items():
-        views[names[i]] = float(np.median(per_view))
+    for i, values in seams.results.items():
+        views[names[i]] = float(np.median(values))
     values = np.array(list(views.values()), dtype=np.float64)
     return {
         "context_views": len(seams.context_views),
         "context_disagreement": {
-            "metric": (
-                "median over pixels of |depth as context - depth as written| / depth as written"
-            ),
+            "metric": "median over pixels of |depth as context - depth as written| / depth as written",
             "views": views,
             "median": float(np.median(values)) if values.size else None,
             "max": float(values.max()) if values.size else None,
