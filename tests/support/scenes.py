@@ -37,7 +37,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from priorbake.geometry.cameras import look_at
+from priorbake.geometry.cameras import camera_centers, look_at
 from priorbake.scene.synthetic import Box, Ground, Shape, cast_rays, surface_maps
 
 __all__ = [
@@ -117,15 +117,7 @@ class SceneInfo:
 
     def camera_centers(self) -> np.ndarray:
         """(V, 3) float64."""
-        R = self.cam_from_world[:, :, :3]
-        t = self.cam_from_world[:, :, 3]
-        return -np.einsum("vji,vj->vi", R, t)
-
-    def project(self, view: int, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pinhole projection into view ``view``: (xy (P, 2), z (P,))."""
-        cam = points_world @ self.cam_from_world[view, :, :3].T + self.cam_from_world[view, :, 3]
-        uvw = cam @ self.K[view].T
-        return uvw[:, :2] / uvw[:, 2:3], cam[:, 2]
+        return camera_centers(self.cam_from_world)
 
 
 # ---------------------------------------------------------------------------
