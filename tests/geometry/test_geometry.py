@@ -306,3 +306,17 @@ def test_pixel_offset_moves_index_coordinates_to_pixel_centres():
     np.testing.assert_array_equal(pixel_offset(-0.5) @ pixel_offset(0.5), np.eye(3))
     # K for index coordinates: the principal point moves by half a pixel, nothing else.
     np.testing.assert_array_equal(pixel_offset(-0.5) @ K, K - [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_normals_of_overflowed_depth_are_nan_without_a_warning():
+    # inf on the principal ray: 0 * inf there, inf - inf in the differences
+    depth = np.full((9, 11), 2.0, np.float32)
+    K = np.array([[10.0, 0.0, 5.5], [0.0, 10.0, 4.5], [0.0, 0.0, 1.0]])
+    depth[4, 5] = np.inf
+    normal = normals_from_depth(depth, K)
+    for r, c in ((4, 5), (3, 5), (5, 5), (4, 4), (4, 6)):  # the pixel and its 4 neighbours
+        assert np.isnan(normal[r, c]).all()
+    assert np.isfinite(normal[1, 1]).all()
+    flipped = orient_normals(np.where(np.isinf(depth)[..., None], np.inf, normal), K)
+    assert np.isinf(flipped[4, 5]).all()
