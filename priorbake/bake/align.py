@@ -455,7 +455,8 @@ def align_pass(
         raise InputError(f"alignment: expected one of {', '.join(ALIGNMENT_MODES)}, got {mode!r}")
     out = PassAlignment(mode=mode)
     if depth_kind == "relative" and mode == "pass":
-        depths, confs = {}, {}
+        depths: dict[int, np.ndarray] = {}
+        confs: dict[int, np.ndarray | None] = {}
         for i in batch.run:
             pred = result.predictions.get(i)
             if pred is None or pred.depth_model is None:
@@ -565,7 +566,7 @@ def finish_view(
         depth, alignment = align_view(view, depth_model, depth_kind, confidence, offered)
     if pred.normal is not None:
         normal = orient_normals(pred.normal.astype(np.float32), view.K)
-    elif alignment.aligned:
+    elif alignment.aligned and depth is not None:
         normal = normals_from_depth(depth, view.K)
     elif depth_model is not None and depth_kind in ("relative", "metric"):
         # Depth up to scale still has the right normals; disparity does not.

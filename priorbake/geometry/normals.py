@@ -69,7 +69,7 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
             X, Y = rays[..., 0] * depth, rays[..., 1] * depth
         else:
             # float32 maps stay float32: the normal of a float32 depth is no better in float64.
-            dt = np.float64 if depth.dtype == np.float64 else np.float32
+            dt = np.dtype(np.float64 if depth.dtype == np.float64 else np.float32)
             d = depth.astype(dt, copy=False)
             X = axes[0].astype(dt)[None, :] * d
             Y = axes[1].astype(dt)[:, None] * d

@@ -226,8 +226,9 @@ def _sweep_volume(
         pool.plane(canvases, plane)
         # planes come in order, so the strictly better ones keep the first maximum
         cv2.compare(plane, best_value, cv2.CMP_GT, dst=better)
-        if small:
-            cv2.bitwise_and(better, d, dst=better)
+        if index is None:  # small: uint8 indices, better (0 or 255) & d is d where better
+            # A scalar operand: cv2 takes it, its type stubs list arrays only.
+            cv2.bitwise_and(better, d, dst=better)  # type: ignore[call-overload]
             cv2.max(best, better, dst=best)
         else:
             index.fill(d)
@@ -279,9 +280,11 @@ def _peak_values(
     outside = np.empty((h, w), dtype=np.uint8)
     distance = np.empty((h, w), dtype=np.float32)
     best_f = best.astype(np.float32)
+    half = float(_PEAK_HALF_WIDTH)
     for d in range(n_planes):
-        cv2.absdiff(best_f, float(d), dst=distance)
-        cv2.compare(distance, float(_PEAK_HALF_WIDTH), cv2.CMP_GT, dst=outside)
+        # Scalar operands: cv2 takes them, its type stubs list arrays only.
+        cv2.absdiff(best_f, float(d), dst=distance)  # type: ignore[call-overload]
+        cv2.compare(distance, half, cv2.CMP_GT, dst=outside)  # type: ignore[call-overload]
         cv2.max(c2, volume[d], dst=candidate)
         cv2.copyTo(candidate, outside, c2)
     if scale is not None:
@@ -480,7 +483,8 @@ def _band_winner(
             for x in (c1, c_lo, c_hi):
                 x[:] = plane
             continue
-        cv2.compare(best, float(k - 1), cv2.CMP_EQ, dst=after)
+        # A scalar operand: cv2 takes it, its type stubs list arrays only.
+        cv2.compare(best, float(k - 1), cv2.CMP_EQ, dst=after)  # type: ignore[call-overload]
         cv2.copyTo(plane, after, c_hi)
         cv2.compare(plane, c1, cv2.CMP_GT, dst=better)
         cv2.copyTo(previous, better, c_lo)
