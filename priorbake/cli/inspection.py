@@ -31,7 +31,14 @@ from priorbake.errors import InputError
     "depth, many unaligned views, normals facing away, NaN over much of a view.",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON (strict: no NaN).")
-def inspect(cache_path, validate, preview, priors, as_json, strict):
+def inspect(
+    cache_path: str,
+    validate: bool,
+    preview: str | None,
+    priors: tuple[str, ...],
+    as_json: bool,
+    strict: bool,
+) -> None:
     """Report what a cache holds."""
     from priorbake.cache.reader import open_cache
     from priorbake.report.inspection import inspect_cache, strict_json
@@ -44,7 +51,8 @@ def inspect(cache_path, validate, preview, priors, as_json, strict):
             missing = [p for p in priors if p not in report["priors"]]
             if missing:
                 raise InputError(
-                    f"--prior {missing[0]}: not in {cache_path} (it has: {', '.join(report['priors']) or 'none'})"
+                    f"--prior {missing[0]}: not in {cache_path} (it has: "
+                    f"{', '.join(report['priors']) or 'none'})"
                 )
             report["priors"] = {k: v for k, v in report["priors"].items() if k in priors}
         if preview:
@@ -72,17 +80,20 @@ def _fmt(x, digits=4) -> str:
 def print_report(report: dict) -> None:
     scene = report["scene"]
     out.print(
-        f"[bold]{report['path']}[/]  ({report['format']['name']} {report['format']['version']}, written by priorbake {report['writer']['version']})"
+        f"[bold]{report['path']}[/]  ({report['format']['name']} {report['format']['version']}, "
+        f"written by priorbake {report['writer']['version']})"
     )
     out.print(
         f"scene {scene['id']} ({scene['layout']}) from {scene['source']}: {report['views']} views, "
-        f"{report['size_range']['width'][1]}x{report['size_range']['height'][1]} max, scale {scene['scale']}, sparse points: {scene.get('has_sparse')}"
+        f"{report['size_range']['width'][1]}x{report['size_range']['height'][1]} max, scale "
+        f"{scene['scale']}, sparse points: {scene.get('has_sparse')}"
     )
     if not report["priors"]:
         out.print("no priors yet")
     for name, p in report["priors"].items():
         out.print(
-            f"\n[bold]{name}[/]: {p['model']} ({p['kind']}), {p['done']}/{p['total']} views done, {p['status']}"
+            f"\n[bold]{name}[/]: {p['model']} ({p['kind']}), {p['done']}/{p['total']} views done, "
+            f"{p['status']}"
         )
         w = p["weights"]
         out.print(
@@ -135,14 +146,17 @@ def print_report(report: dict) -> None:
             out.print("  alignment: none needed (the model's depth is in scene units)")
         elif d["kind"] != "none":
             out.print(
-                f"  alignment: {a['aligned_views']} views aligned, rmse median {_fmt(a['rmse_median'])} max {_fmt(a['rmse_max'])} (scene units)"
+                f"  alignment: {a['aligned_views']} views aligned, rmse median "
+                f"{_fmt(a['rmse_median'])} max {_fmt(a['rmse_max'])} (scene units)"
             )
         if p.get("windows"):
             w = p["windows"]
             seams = w["context_disagreement"]
             out.print(
-                f"  windows: {w['context_views']} views also run as context; their aligned depth there differs from "
-                f"the written one by {_fmt(seams['median'], 3)} median, {_fmt(seams['max'], 3)} max (relative, "
+                f"  windows: {w['context_views']} views also run as context; their aligned depth "
+                "there differs from "
+                f"the written one by {_fmt(seams['median'], 3)} median, {_fmt(seams['max'], 3)} "
+                "max (relative, "
                 f"{len(seams['views'])} views compared)"
             )
         for view, reason in p["failed"].items():
