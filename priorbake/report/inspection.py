@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -72,7 +73,9 @@ def _prior_report(prior: Prior) -> dict:
         name: {"dtype": str(prior.group[name].dtype), "shape": list(prior.group[name].shape)}
         for name in sorted(prior.arrays)
     }
-    depth_values, model_values, conf_values = [], [], []
+    depth_values: list[np.ndarray] = []
+    model_values: list[np.ndarray] = []
+    conf_values: list[np.ndarray] = []
     for i in _sample(len(prior)):
         if not done[i]:
             continue
@@ -304,7 +307,8 @@ def inspect_cache(path: str | Path, *, validate: bool = False) -> dict:
     """A cache's scene, views and per-prior statistics (and, with ``validate``,
     ``problems`` and ``warnings``: see :func:`validate_prior`)."""
     cache = open_cache(path)
-    report = {
+    priors: dict[str, dict] = {}
+    report: dict[str, Any] = {
         "path": str(cache.path),
         "format": {"name": cache.attrs["format"], "version": cache.attrs["version"]},
         "writer": cache.attrs["writer"],
@@ -314,12 +318,12 @@ def inspect_cache(path: str | Path, *, validate: bool = False) -> dict:
             "width": [int(cache.sizes[:, 0].min()), int(cache.sizes[:, 0].max())],
             "height": [int(cache.sizes[:, 1].min()), int(cache.sizes[:, 1].max())],
         },
-        "priors": {},
+        "priors": priors,
     }
     problems, warnings = [], []
     for name in cache.priors:
         prior = cache.prior(name)
-        report["priors"][name] = _prior_report(prior)
+        priors[name] = _prior_report(prior)
         if validate:
             found, warned = validate_prior(cache, prior)
             problems.extend(found)
