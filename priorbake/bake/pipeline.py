@@ -38,7 +38,7 @@ from priorbake.cache.writer import CacheWriter, PriorWriter
 from priorbake.errors import InputError
 from priorbake.geometry.confidence import normalize_confidence
 from priorbake.geometry.resample import scale_intrinsics
-from priorbake.models.base import Batch, BatchResult, PriorModel
+from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel
 from priorbake.scene.images import LoadedImage, load_image
 from priorbake.scene.types import Scene, View
 
@@ -120,7 +120,7 @@ def scale_scene(scene: Scene, scale: float) -> Scene:
 def prior_attrs(model: PriorModel) -> dict:
     """The prior group's attributes before any view is written."""
     base = model.attrs()
-    kind = model.depth_kind
+    kind = DepthKind(model.depth_kind)
     return {
         "model": base["model"],
         "kind": model.kind,
@@ -130,9 +130,9 @@ def prior_attrs(model: PriorModel) -> dict:
         "options": base.get("options", {}),
         "outputs": base.get("outputs", {}),
         "depth": {
-            "kind": kind,
-            "units": "scene" if kind == "scene" else "model",
-            "aligned": "native" if kind == "scene" else "none",
+            "kind": kind.value,
+            "units": "scene" if kind is DepthKind.SCENE else "model",
+            "aligned": "native" if kind is DepthKind.SCENE else "none",
         },
         "normal": {"frame": "opencv_camera", "source": "none"},
         "confidence": {"normalization": "minmax" if model.has_confidence else "none"},
@@ -459,7 +459,7 @@ def _bake(
         prior = cache.prior(
             group_name,
             prior_attrs(model),
-            has_depth=model.depth_kind != "none",
+            has_depth=model.depth_kind != DepthKind.NONE,
             has_confidence=model.has_confidence,
             force=force,
         )
@@ -485,7 +485,7 @@ def _bake(
             on_start(to_write, summary.skipped)
         writer = _Writer(scene, model, prior, summary, progress)
         writer.image_digests = images
-        if model.depth_kind not in ("scene", "none") and any(
+        if model.depth_kind not in (DepthKind.SCENE, DepthKind.NONE) and any(
             set(b.run) - set(b.write) for b in batches
         ):
             writer.seams = _ContextCheck(batches, prior, done)
@@ -601,7 +601,7 @@ def _finish_attrs(prior: PriorWriter, model: PriorModel, writer: _Writer) -> Non
         counts = Counter(str(m) for m, d in zip(stored, done, strict=True) if d and m)
         methods = dict(sorted(counts.items()))
     depth = dict(attrs["depth"])
-    if model.depth_kind not in ("scene", "none"):
+    if model.depth_kind not in (DepthKind.SCENE, DepthKind.NONE):
         aligned = {
             "sparse" if m in _SPARSE_METHODS else m
             for m in methods
@@ -631,7 +631,7 @@ def _finish_attrs(prior: PriorWriter, model: PriorModel, writer: _Writer) -> Non
             depth.pop("note", None)
         depth["alignment"] = {
             "views": methods,
-            "space": "inverse_depth" if model.depth_kind == "disparity" else "depth",
+            "space": "inverse_depth" if model.depth_kind == DepthKind.DISPARITY else "depth",
             "rmse_units": "scene",
             "mode": getattr(model, "alignment", "view"),
             "acceptance": acceptance_attrs(),

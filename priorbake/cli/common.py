@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import errno
 import shutil
+from collections.abc import Iterator
 from contextlib import contextmanager
 
 import click
 from rich.console import Console
-from rich.progress import TextColumn
+from rich.progress import Task, TextColumn
+from rich.text import Text
 
 from priorbake.entry import INTERRUPTED, TERMINATED
 from priorbake.errors import InputError, PriorbakeError, RunFailed, Terminated
@@ -74,7 +76,7 @@ def os_error_line(exc: OSError) -> str:
 
 
 @contextmanager
-def user_errors():
+def user_errors() -> Iterator[None]:
     """Turn the library's errors into one ``Error: ...`` line and its exit code."""
     try:
         yield
@@ -99,10 +101,8 @@ def _views_per_second(task) -> str:
 class RateColumn(TextColumn):
     """Views per second of a rich progress task."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         super().__init__("")
 
-    def render(self, task):
-        from rich.text import Text
-
+    def render(self, task: Task) -> Text:
         return Text(_views_per_second(task))

@@ -36,7 +36,16 @@ from priorbake.cli.common import console, out, user_errors
 @click.option(
     "--force", is_flag=True, help="Recompute views already done, or with other parameters."
 )
-def confidence(cache_path, prior_name, neighbours, tau, use_normals, depth_prior, target, force):
+def confidence(
+    cache_path: str,
+    prior_name: str,
+    neighbours: int,
+    tau: float,
+    use_normals: bool,
+    depth_prior: str | None,
+    target: str | None,
+    force: bool,
+) -> None:
     """Derive a multi-view consistency confidence for a cached prior."""
     from priorbake.derive.consistency import compute_consistency
 
@@ -61,7 +70,8 @@ def confidence(cache_path, prior_name, neighbours, tau, use_normals, depth_prior
                 progress=lambda done, total: progress.update(task, completed=done, total=total),
             )
     out.print(
-        f"{summary.source} -> {summary.target}: {summary.written} views written, {summary.skipped} already done"
+        f"{summary.source} -> {summary.target}: {summary.written} views written, "
+        f"{summary.skipped} already done"
     )
     for name in summary.missing:
         out.print(f"[yellow]skipped[/] {name}: not done in '{summary.source}'")

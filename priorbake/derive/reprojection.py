@@ -39,9 +39,11 @@ from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
-from priorbake.errors import InputError, ShapeError
-from priorbake.geometry.cameras import relative_pose
+from priorbake.checks import Dims, as_K, check_array, check_shape, expected
+from priorbake.errors import InputError
+from priorbake.geometry.cameras import pixel_offset, relative_pose
 from priorbake.geometry.confidence import normalize_confidence
 
 __all__ = [
@@ -58,28 +60,12 @@ _NAN = float("nan")
 # -- checks ---------------------------------------------------------------------
 
 
-def _depth_map(name: str, depth) -> np.ndarray:
-    depth = np.asarray(depth)
-    if depth.ndim != 2:
-        raise ShapeError(f"{name}: expected shape (H, W), got {depth.shape}")
-    if depth.dtype.kind != "f":
-        raise ShapeError(f"{name}: expected a float dtype, got {depth.dtype}")
-    return depth
-
-
 def _camera(name: str, K, cam_from_world) -> tuple[np.ndarray, np.ndarray]:
-    K = np.asarray(K, dtype=np.float64)
-    cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ShapeError(f"{name} K: expected shape (3, 3), got {K.shape}")
+    K = as_K(K, f"{name} K")
     if not np.allclose(K[2], (0.0, 0.0, 1.0)):
-        raise ShapeError(
-            f"{name} K: expected a pinhole matrix with last row (0, 0, 1), got {K[2].tolist()}"
-        )
-    if cam_from_world.shape != (3, 4):
-        raise ShapeError(
-            f"{name} cam_from_world: expected shape (3, 4), got {cam_from_world.shape}"
-        )
+        raise expected(f"{name} K", "a pinhole matrix with last row (0, 0, 1)", K[2].tolist())
+    cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
+    check_shape(f"{name} cam_from_world", cam_from_world, "3 4")
     return K, cam_from_world
 
 
@@ -127,8 +113,8 @@ def _relative_homography(ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_world, p
     multiply-adds).
     """
     R_rel, t_rel = relative_pose(ref_cam_from_world, nbr_cam_from_world)
-    to_index = np.array([[1.0, 0.0, pad - 0.5], [0.0, 1.0, pad - 0.5], [0.0, 0.0, 1.0]])
-    from_index = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+    to_index = pixel_offset(pad - 0.5)
+    from_index = pixel_offset(0.5)
     G = to_index @ nbr_K @ R_rel @ np.linalg.inv(ref_K) @ from_index
     q = to_index @ nbr_K @ t_rel
     return G, q, R_rel
@@ -162,7 +148,13 @@ def _remap_coords(depth: np.ndarray, G: np.ndarray, q: np.ndarray, ws: _Workspac
     ws.map_y *= ws.tmp
 
 
-def project_depth(ref_depth, ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_world):
+def project_depth(
+    ref_depth: npt.ArrayLike,
+    ref_K: npt.ArrayLike,
+    ref_cam_from_world: npt.ArrayLike,
+    nbr_K: npt.ArrayLike,
+    nbr_cam_from_world: npt.ArrayLike,
+) -> tuple[np.ndarray, np.ndarray]:
     """Where each reference pixel's 3D point lands in a neighbour view.
 
     Args:
@@ -173,7 +165,7 @@ def project_depth(ref_depth, ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_worl
         xy: (H, W, 2) float32 pixel coordinates in the neighbour, +0.5 convention.
         z: (H, W) float32 depth of the point in the neighbour's camera frame.
     """
-    depth = _clean_depth(_depth_map("ref_depth", ref_depth))
+    depth = _clean_depth(check_array("ref_depth", ref_depth, "H W", "floating"))
     ref_K, ref_cam_from_world = _camera("reference", ref_K, ref_cam_from_world)
     nbr_K, nbr_cam_from_world = _camera("neighbour", nbr_K, nbr_cam_from_world)
     G, q, _ = _relative_homography(ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_world)
@@ -184,15 +176,15 @@ def project_depth(ref_depth, ref_K, ref_cam_from_world, nbr_K, nbr_cam_from_worl
 
 
 def warp_depth(
-    ref_depth,
-    ref_K,
-    ref_cam_from_world,
-    nbr_depth,
-    nbr_K,
-    nbr_cam_from_world,
+    ref_depth: npt.ArrayLike,
+    ref_K: npt.ArrayLike,
+    ref_cam_from_world: npt.ArrayLike,
+    nbr_depth: npt.ArrayLike,
+    nbr_K: npt.ArrayLike,
+    nbr_cam_from_world: npt.ArrayLike,
     *,
-    interpolation="linear",
-):
+    interpolation: str = "linear",
+) -> tuple[np.ndarray, np.ndarray]:
     """The neighbour's depth gathered at each reference pixel's projection.
 
     Args:
@@ -205,8 +197,8 @@ def warp_depth(
         sampled: (H, W) float32 neighbour depth there (NaN outside its image).
     """
     flag = _interp_flag(interpolation)
-    depth = _clean_depth(_depth_map("ref_depth", ref_depth))
-    nbr = _clean_depth(_depth_map("nbr_depth", nbr_depth))
+    depth = _clean_depth(check_array("ref_depth", ref_depth, "H W", "floating"))
+    nbr = _clean_depth(check_array("nbr_depth", nbr_depth, "H W", "floating"))
     ref_K, ref_cam_from_world = _camera("reference", ref_K, ref_cam_from_world)
     nbr_K, nbr_cam_from_world = _camera("neighbour", nbr_K, nbr_cam_from_world)
     nbr, pad = _pad_for(flag, nbr)
@@ -283,14 +275,14 @@ def _normal_agreement(ref_normal, nbr_normal, R_rel, ws, flag, tau_normal) -> np
 
 
 def consistency_score(
-    ref_depth,
-    ref_K,
-    ref_cam_from_world,
+    ref_depth: npt.ArrayLike,
+    ref_K: npt.ArrayLike,
+    ref_cam_from_world: npt.ArrayLike,
     nbr_depths: Sequence[np.ndarray],
-    nbr_Ks,
-    nbr_cams_from_world,
+    nbr_Ks: npt.ArrayLike,
+    nbr_cams_from_world: npt.ArrayLike,
     *,
-    ref_normal=None,
+    ref_normal: npt.ArrayLike | None = None,
     nbr_normals: Sequence[np.ndarray] | None = None,
     tau: float = 0.01,
     occlusion: float | None = None,
@@ -316,7 +308,8 @@ def consistency_score(
         0 where no neighbour has evidence.
     """
     flag = _interp_flag(interpolation)
-    depth = _clean_depth(_depth_map("ref_depth", ref_depth))
+    ref_dims: Dims = {}
+    depth = _clean_depth(check_array("ref_depth", ref_depth, "H W", "floating", ref_dims))
     ref_K, ref_cam_from_world = _camera("reference", ref_K, ref_cam_from_world)
     if not tau > 0:
         raise InputError(f"tau: expected a positive relative depth error, got {tau}")
@@ -327,34 +320,32 @@ def consistency_score(
     nbr_cams_from_world = np.asarray(nbr_cams_from_world, dtype=np.float64).reshape(-1, 3, 4)
     k = len(nbr_depths)
     if nbr_Ks.shape[0] != k or nbr_cams_from_world.shape[0] != k:
-        raise ShapeError(
-            f"neighbours: expected {k} K and cam_from_world matrices for {k} depth maps, "
-            f"got {nbr_Ks.shape[0]} and {nbr_cams_from_world.shape[0]}"
+        raise expected(
+            "neighbours",
+            f"{k} K and cam_from_world matrices for {k} depth maps",
+            f"{nbr_Ks.shape[0]} and {nbr_cams_from_world.shape[0]}",
         )
     use_normals = ref_normal is not None
     if use_normals:
         ref_normal = np.asarray(ref_normal, dtype=np.float32)
-        if ref_normal.shape != depth.shape + (3,):
-            raise ShapeError(
-                f"ref_normal: expected shape {depth.shape + (3,)}, got {ref_normal.shape}"
-            )
+        check_shape("ref_normal", ref_normal, "H W 3", ref_dims)
         if nbr_normals is None or len(nbr_normals) != k:
             got = None if nbr_normals is None else len(nbr_normals)
-            raise ShapeError(f"nbr_normals: expected {k} normal maps with ref_normal, got {got}")
+            raise expected("nbr_normals", f"{k} normal maps with ref_normal", got)
     tau_normal = np.deg2rad(float(tau_normal_deg))
     ws = _Workspace(*depth.shape)
     acc = np.zeros(depth.shape, np.float32)
     count = np.zeros(depth.shape, np.float32)
     for n in range(k):
-        nbr_depth = _clean_depth(_depth_map(f"nbr_depths[{n}]", nbr_depths[n]))
+        nbr_dims: Dims = {}
+        nbr_depth = _clean_depth(
+            check_array(f"nbr_depths[{n}]", nbr_depths[n], "H W", "floating", nbr_dims)
+        )
         nbr_K, nbr_cfw = _camera(f"neighbour {n}", nbr_Ks[n], nbr_cams_from_world[n])
         nbr_normal = None
-        if use_normals:
+        if use_normals and nbr_normals is not None:
             nbr_normal = np.asarray(nbr_normals[n], dtype=np.float32)
-            if nbr_normal.shape != nbr_depth.shape + (3,):
-                raise ShapeError(
-                    f"nbr_normals[{n}]: expected shape {nbr_depth.shape + (3,)}, got {nbr_normal.shape}"
-                )
+            check_shape(f"nbr_normals[{n}]", nbr_normal, "H W 3", nbr_dims)
         nbr_depth, pad = _pad_for(flag, nbr_depth)
         if nbr_normal is not None:
             nbr_normal, _ = _pad_for(flag, nbr_normal)
@@ -392,9 +383,9 @@ def _normalise(raw: np.ndarray) -> np.ndarray:
 def consistency_confidence(
     ref_index: int,
     depths: Sequence[np.ndarray] | Mapping[int, np.ndarray],
-    Ks,
-    cam_from_world,
-    neighbours,
+    Ks: npt.ArrayLike,
+    cam_from_world: npt.ArrayLike,
+    neighbours: npt.ArrayLike,
     *,
     normals: Sequence[np.ndarray] | Mapping[int, np.ndarray] | None = None,
     tau: float = 0.01,
@@ -419,18 +410,12 @@ def consistency_confidence(
     """
     Ks = np.asarray(Ks, dtype=np.float64)
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-    if Ks.ndim != 3 or Ks.shape[1:] != (3, 3):
-        raise ShapeError(f"Ks: expected shape (V, 3, 3), got {Ks.shape}")
-    if cam_from_world.shape != (Ks.shape[0], 3, 4):
-        raise ShapeError(
-            f"cam_from_world: expected shape ({Ks.shape[0]}, 3, 4), got {cam_from_world.shape}"
-        )
-    neighbours = np.asarray(neighbours, dtype=np.int64)
-    if neighbours.ndim == 2:
-        neighbours = neighbours[ref_index]
-    if neighbours.ndim != 1:
-        raise ShapeError(f"neighbours: expected shape (k,) or (V, k), got {neighbours.shape}")
-    nbrs = [int(n) for n in neighbours if int(n) != ref_index]
+    dims = check_shape("Ks", Ks, "V 3 3")
+    check_shape("cam_from_world", cam_from_world, "V 3 4", dims)
+    table = np.asarray(neighbours, dtype=np.int64)
+    check_shape("neighbours", table, "k | V k")
+    row = table[ref_index] if table.ndim == 2 else table
+    nbrs = [int(n) for n in row if int(n) != ref_index]
     raw = consistency_score(
         depths[ref_index],
         Ks[ref_index],

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,6 +36,7 @@ from priorbake.evaluate.metrics import (
     sparsification,
 )
 from priorbake.geometry.fitting import fit_scale_shift
+from priorbake.models.base import DepthKind
 
 __all__ = [
     "CONFIDENT",
@@ -184,7 +186,11 @@ def _fit_to_gt(
     if ok.sum() < 2:
         return None
     x = depth_model[ok].astype(np.float64)
-    target = 1.0 / gt[ok].astype(np.float64) if kind == "disparity" else gt[ok].astype(np.float64)
+    target = (
+        1.0 / gt[ok].astype(np.float64)
+        if kind == DepthKind.DISPARITY
+        else gt[ok].astype(np.float64)
+    )
     try:
         scale, shift = fit_scale_shift(x, target)
     except InputError:
@@ -260,7 +266,11 @@ def _metrics(pool: _Pool, steps: int) -> tuple[dict, dict | None]:
 
 
 def evaluate_cache(
-    cache_path: Path, priors: list[str], scene_root: Path | None = None, *, steps: int = _STEPS
+    cache_path: str | Path,
+    priors: Sequence[str],
+    scene_root: str | Path | None = None,
+    *,
+    steps: int = _STEPS,
 ) -> EvalReport:
     """Compare priors of a cache with the scene's ground truth, per view and per scene.
 
@@ -300,12 +310,14 @@ def evaluate_cache(
         source = cache.scene.get("source")
         if not source:
             raise InputError(
-                f"{cache.path}: the cache records no scene folder; pass the scene folder with --scene-root"
+                f"{cache.path}: the cache records no scene folder; pass the scene folder with "
+                "--scene-root"
             )
         scene_root = Path(source)
         if not scene_root.is_dir():
             raise InputError(
-                f"{cache.path}: the scene folder it was baked from ({scene_root}) is gone; pass the scene folder with --scene-root"
+                f"{cache.path}: the scene folder it was baked from ({scene_root}) is gone; pass "
+                "the scene folder with --scene-root"
             )
     scene_root = Path(scene_root)
     report = EvalReport(str(cache.path), str(scene_root), list(priors))
@@ -319,12 +331,14 @@ def evaluate_cache(
         looked = ground_truth_paths(scene_root, cache.names[0])
         tried = ", ".join(str(p.relative_to(scene_root)) for ps in looked.values() for p in ps)
         raise InputError(
-            f"{scene_root}: no ground truth for the cache's views (looked for {tried} and the same for the other "
+            f"{scene_root}: no ground truth for the cache's views (looked for {tried} and the "
+            "same for the other "
             "views); eval needs ground-truth depth or normal maps beside the images"
         )
     if len(gts) < len(cache.names):
         report.notes.append(
-            f"{len(cache.names) - len(gts)} of {len(cache.names)} views have no ground truth and were skipped"
+            f"{len(cache.names) - len(gts)} of {len(cache.names)} views have no ground truth and "
+            "were skipped"
         )
 
     for prior_name in priors:
@@ -339,20 +353,20 @@ def evaluate_cache(
                 skipped += 1
                 continue
             w, h = view.size
-            gt_shape = (gt_depth if gt_depth is not None else gt_normal).shape[:2]
+            gt_any = gt_depth if gt_depth is not None else gt_normal
+            assert gt_any is not None  # gts holds only views with some ground truth
+            gt_shape = gt_any.shape[:2]
             if gt_shape != (h, w):
                 what = ground_truth_paths(scene_root, view.name)[
                     "depth" if gt_depth is not None else "normal"
                 ][0]
                 raise InputError(
-                    f"{what}: ground truth is {gt_shape[1]}x{gt_shape[0]} but prior '{prior_name}' stores "
-                    f"{view.name} at {w}x{h}; evaluate a cache baked at the images' resolution (--scale 1)"
+                    f"{what}: ground truth is {gt_shape[1]}x{gt_shape[0]} but prior "
+                    f"'{prior_name}' stores "
+                    f"{view.name} at {w}x{h}; evaluate a cache baked at the images' resolution "
+                    "(--scale 1)"
                 )
-            fg = (
-                np.isfinite(gt_depth)
-                if gt_depth is not None
-                else np.isfinite(gt_normal).all(axis=-1)
-            )
+            fg = np.isfinite(gt_any) if gt_depth is not None else np.isfinite(gt_any).all(axis=-1)
             row: dict = {"prior": prior_name, "view": view.name, "foreground_pixels": int(fg.sum())}
             pred = None
             if view.depth is not None and np.isfinite(view.depth).any():
@@ -402,7 +416,8 @@ def evaluate_cache(
             report.notes.append(f"{prior_name}: {skipped} views not baked yet were skipped")
         if pool.foreground == 0:
             raise InputError(
-                f"{cache.path}: prior '{prior_name}' has no finished view with ground truth; finish the bake first"
+                f"{cache.path}: prior '{prior_name}' has no finished view with ground truth; "
+                "finish the bake first"
             )
         summary, curves = _metrics(pool, steps)
         alignments = sorted({r["alignment"] for r in report.rows if r["prior"] == prior_name})

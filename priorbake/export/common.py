@@ -9,15 +9,19 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
-from priorbake.checks import require_float, require_shape
+from priorbake.checks import check_dtype, check_shape
 from priorbake.errors import InputError
+
+if TYPE_CHECKING:
+    from priorbake.cache.reader import Cache, Prior, PriorView
 
 __all__ = [
     "BLENDER_LAYOUTS",
@@ -51,7 +55,7 @@ class ExportResult(list):
     views (exported), skipped (names of views not done), notes (one line per fact).
     """
 
-    def __init__(self, paths, metadata: dict):
+    def __init__(self, paths: Iterable[Path], metadata: dict):
         super().__init__(paths)
         self.metadata = metadata
 
@@ -72,8 +76,8 @@ class ExportContext:
         notes: one line per fact, shown by the CLI.
     """
 
-    cache: object
-    prior: object
+    cache: Cache
+    prior: Prior
     requested: str
     out_dir: Path
     scene_root: Path
@@ -91,13 +95,13 @@ class ExportContext:
 class Views:
     """One view's maps at a time (the plan is made up front, the maps read when written)."""
 
-    def __init__(self, prior):
+    def __init__(self, prior: Prior) -> None:
         self.prior = prior
-        self.index = None
-        self.view = None
+        self.index: int | None = None
+        self.view: PriorView | None = None
 
-    def __call__(self, index: int):
-        if self.index != index:
+    def __call__(self, index: int) -> PriorView:
+        if self.view is None or self.index != index:
             self.view = self.prior[index]
             self.index = index
         return self.view
@@ -130,7 +134,9 @@ def require_scene_depth(ctx: ExportContext, fmt: str) -> None:
             )
 
 
-def unique_stems(names: list[str], indices, stem_of: Callable[[str], str]) -> dict[int, str]:
+def unique_stems(
+    names: list[str], indices: Iterable[int], stem_of: Callable[[str], str]
+) -> dict[int, str]:
     """``{view index: file stem}``, refusing two views whose files would collide."""
     stems = {int(i): stem_of(names[i]) for i in indices}
     seen: dict[str, int] = {}
@@ -159,7 +165,7 @@ def opengl_from_cam_from_world(cam_from_world: np.ndarray) -> np.ndarray:
         (4, 4) float64.
     """
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-    require_shape("cam_from_world", cam_from_world, (3, 4))
+    check_shape("cam_from_world", cam_from_world, "3 4")
     R, t = cam_from_world[:, :3], cam_from_world[:, 3]
     c2w = np.eye(4)
     c2w[:3, :3] = R.T
@@ -178,9 +184,10 @@ def fill_nearest(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
         A float32 copy of ``values`` with every pixel finite.
     """
     values = np.asarray(values)
-    require_float("values", values)
+    dims = check_shape("values", values, "H W | H W C")
+    check_dtype("values", values, "floating")
     valid = np.asarray(valid, dtype=bool)
-    require_shape("valid", valid, values.shape[:2])
+    check_shape("valid", valid, "H W", dims)
     out = np.array(values, dtype=np.float32, copy=True)
     if valid.all():
         return out
@@ -205,7 +212,7 @@ def encode_normals_png(normal: np.ndarray) -> np.ndarray:
     pixel must be finite: fill unknown normals before encoding.
     """
     n = np.asarray(normal, dtype=np.float32)
-    require_shape("normal", n, (None, None, 3))
+    check_shape("normal", n, "H W 3")
     if not np.isfinite(n).all():
         raise InputError("encode_normals_png: the normal map has NaN pixels; fill them first")
     n = n * np.array([1.0, -1.0, -1.0], np.float32)

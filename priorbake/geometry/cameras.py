@@ -9,14 +9,16 @@ P points, ``...`` any batch axes.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
-from priorbake.checks import as_K, as_size, require_float, require_shape
+from priorbake.checks import as_K, as_size, check_dtype, check_shape
 from priorbake.errors import InputError
 
 __all__ = [
     "backproject",
     "camera_centers",
     "look_at",
+    "pixel_offset",
     "pixel_rays",
     "project",
     "relative_pose",
@@ -34,14 +36,17 @@ def camera_centers(cam_from_world: np.ndarray) -> np.ndarray:
         (V, 3) float64.
     """
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-    if cam_from_world.ndim != 3 or cam_from_world.shape[1:] != (3, 4):
-        raise ValueError(f"cam_from_world: expected shape (V, 3, 4), got {cam_from_world.shape}")
+    check_shape("cam_from_world", cam_from_world, "V 3 4")
     R = cam_from_world[:, :, :3]
     t = cam_from_world[:, :, 3]
     return -np.einsum("vji,vj->vi", R, t)
 
 
-def look_at(centre, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(
+    centre: npt.ArrayLike,
+    target: npt.ArrayLike = (0.0, 0.0, 0.0),
+    up: npt.ArrayLike = (0.0, 0.0, 1.0),
+) -> np.ndarray:
     """The OpenCV ``cam_from_world`` of a camera at ``centre`` looking at ``target``.
 
     Image x is ``forward x up`` (right), image y is ``forward x right`` (down),
@@ -56,10 +61,13 @@ def look_at(centre, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
     centre = np.asarray(centre, dtype=np.float64).reshape(3)
     forward = np.asarray(target, dtype=np.float64).reshape(3) - centre
     forward /= np.linalg.norm(forward)
-    right = np.cross(forward, np.asarray(up, dtype=np.float64).reshape(3))
+    up_axis = np.asarray(up, dtype=np.float64).reshape(3)
+    right = np.cross(forward, up_axis)
     norm = np.linalg.norm(right)
     if norm == 0:
-        raise InputError(f"look_at: up {tuple(up)} is parallel to the viewing direction")
+        raise InputError(
+            f"look_at: up {tuple(up_axis.tolist())} is parallel to the viewing direction"
+        )
     right /= norm
     R = np.stack([right, np.cross(forward, right), forward])
     return np.concatenate([R, (-R @ centre)[:, None]], axis=1)
@@ -77,8 +85,8 @@ def relative_pose(
     """
     src = np.asarray(src_cam_from_world, dtype=np.float64)
     dst = np.asarray(dst_cam_from_world, dtype=np.float64)
-    require_shape("src_cam_from_world", src, (3, 4))
-    require_shape("dst_cam_from_world", dst, (3, 4))
+    check_shape("src_cam_from_world", src, "3 4")
+    check_shape("dst_cam_from_world", dst, "3 4")
     R = dst[:, :3] @ src[:, :3].T
     return R, dst[:, 3] - R @ src[:, 3]
 
@@ -114,6 +122,17 @@ def view_neighbours(cam_from_world: np.ndarray, k: int) -> np.ndarray:
     np.fill_diagonal(score, np.inf)
     order = np.lexsort((np.broadcast_to(np.arange(n_views), score.shape), score), axis=1)
     return order[:, :k].astype(np.int64)
+
+
+def pixel_offset(offset: float) -> np.ndarray:
+    """(3, 3) homography that adds ``offset`` to both pixel coordinates.
+
+    ``pixel_offset(0.5)`` takes integer pixel indices (cv2.remap's and
+    warpPerspective's convention, pixel centre at (j, i)) to this package's +0.5
+    convention; ``pixel_offset(-0.5)`` goes back. So ``pixel_offset(-0.5) @ K``
+    is K for index coordinates.
+    """
+    return np.array([[1.0, 0.0, offset], [0.0, 1.0, offset], [0.0, 0.0, 1.0]])
 
 
 def separable_rays(K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray] | None:
@@ -166,8 +185,8 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         (H, W, 3) float64 points; NaN where depth is NaN.
     """
     depth = np.asarray(depth)
-    require_shape("depth", depth, (None, None))
-    require_float("depth", depth)
+    check_shape("depth", depth, "H W")
+    check_dtype("depth", depth, "floating")
     h, w = depth.shape
     return pixel_rays(K, (w, h)) * depth.astype(np.float64)[..., None]
 
@@ -186,10 +205,10 @@ def project(
         z: (P,) float64 camera-frame depth.
     """
     points_world = np.asarray(points_world, dtype=np.float64)
-    require_shape("points_world", points_world, (None, 3))
+    check_shape("points_world", points_world, "P 3")
     K = as_K(K)
     cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-    require_shape("cam_from_world", cam_from_world, (3, 4))
+    check_shape("cam_from_world", cam_from_world, "3 4")
     cam = points_world @ cam_from_world[:, :3].T + cam_from_world[:, 3]
     z = cam[:, 2].copy()
     uvw = cam @ K.T

@@ -17,10 +17,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from priorbake.errors import InputError, ShapeError
+
+if TYPE_CHECKING:
+    import onnxruntime as ort
 
 __all__ = [
     "DEVICES",
@@ -57,7 +62,7 @@ _DEVICE_PROVIDERS = {
 # for with --device tensorrt, not by accident.
 _AUTO_ORDER = ["CUDAExecutionProvider", "CoreMLExecutionProvider", "DmlExecutionProvider", _CPU]
 
-_ORT_DTYPES = {
+_ORT_DTYPES: dict[str, np.dtype] = {
     "tensor(float)": np.dtype(np.float32),
     "tensor(float16)": np.dtype(np.float16),
     "tensor(double)": np.dtype(np.float64),
@@ -129,7 +134,7 @@ def installed_runtimes() -> list[tuple[str, str]]:
     return found
 
 
-def import_onnxruntime():
+def import_onnxruntime() -> ModuleType:
     """The ``onnxruntime`` module, or an :class:`InputError` that says how to install one."""
     try:
         import onnxruntime
@@ -198,7 +203,7 @@ class OnnxModel:
     def __init__(
         self,
         path: Path,
-        session,
+        session: ort.InferenceSession,
         *,
         device: str,
         requested: list[str],
@@ -322,7 +327,8 @@ def _load_proto(path: Path):
         ) from None
     except Exception as exc:  # noqa: BLE001 - anything the parser refuses is "not ONNX" to the user
         raise InputError(
-            f"{path} is not an ONNX model: {type(exc).__name__}: {exc}; pass the .onnx file with --weights"
+            f"{path} is not an ONNX model: {type(exc).__name__}: {exc}; pass the .onnx file with "
+            "--weights"
         ) from None
     if proto.ir_version <= 0 or not proto.HasField("graph") or not proto.graph.node:
         raise InputError(
@@ -382,7 +388,8 @@ def _check_external(path: Path, refs: dict[str, int]) -> list[Path]:
 def _check_exists(path: Path) -> None:
     if not path.is_file():
         raise InputError(
-            f"weights not found: {path}; put the ONNX file there or pass --weights (see `priorbake models --guide`)"
+            f"weights not found: {path}; put the ONNX file there or pass --weights (see "
+            "`priorbake models --guide`)"
         )
 
 
@@ -533,7 +540,8 @@ def check_contract(
                 bad.append(f"dtype {np.dtype(info.dtype).name}")
             if bad:
                 problems.append(
-                    f"{side} {spec.role}: expected {spec.describe()}; {name} has {' and '.join(bad)}"
+                    f"{side} {spec.role}: expected {spec.describe()}; {name} has "
+                    f"{' and '.join(bad)}"
                 )
                 continue
             found[spec.role] = name

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from priorbake.cache.reader import Cache
-from priorbake.checks import require_shape
+from priorbake.checks import check_shape
 from priorbake.errors import InputError
 
 __all__ = [
@@ -61,7 +61,7 @@ def colorize_depth(depth: np.ndarray, *, disparity: bool = False) -> Colorized:
     a disparity (larger = nearer) and is coloured as it is.
     """
     depth = np.asarray(depth, dtype=np.float64)
-    require_shape("depth", depth, (None, None))
+    check_shape("depth", depth, "H W")
     valid = np.isfinite(depth) & (depth > 0)
     inv = depth if disparity else np.where(valid, 1.0 / np.where(valid, depth, 1.0), np.nan)
     image, lo, hi = _colorize(np.where(valid, inv, np.nan), cv2.COLORMAP_TURBO)
@@ -73,7 +73,7 @@ def colorize_depth(depth: np.ndarray, *, disparity: bool = False) -> Colorized:
 def colorize_confidence(conf: np.ndarray) -> Colorized:
     """(H, W) float in [0, 1] -> viridis over [0, 1], NaN black; lo/hi are the view's range."""
     conf = np.asarray(conf, dtype=np.float64)
-    require_shape("confidence", conf, (None, None))
+    check_shape("confidence", conf, "H W")
     image, _, _ = _colorize(conf, cv2.COLORMAP_VIRIDIS, lo=0.0, hi=1.0)
     finite = np.isfinite(conf)
     lo = float(conf[finite].min()) if finite.any() else float("nan")
@@ -84,7 +84,7 @@ def colorize_confidence(conf: np.ndarray) -> Colorized:
 def colorize_normal(normal: np.ndarray) -> Colorized:
     """(H, W, 3) unit normals (OpenCV camera frame) -> RGB = (n + 1) / 2, NaN black."""
     normal = np.asarray(normal, dtype=np.float64)
-    require_shape("normal", normal, (None, None, 3))
+    check_shape("normal", normal, "H W 3")
     finite = np.isfinite(normal).all(axis=-1)
     rgb = np.clip(np.nan_to_num((normal + 1.0) * 0.5, nan=0.0), 0, 1)
     image = (rgb[..., ::-1] * 255).round().astype(np.uint8)

@@ -18,6 +18,7 @@ import numpy as np
 import simplejpeg
 
 from priorbake.errors import InputError
+from priorbake.scene.types import View
 
 __all__ = [
     "LoadedImage",
@@ -140,7 +141,8 @@ def decode_image(path: str | Path) -> np.ndarray:
             image = image[:, :, [2, 1, 0, 3]]
         else:
             raise InputError(
-                f"{path}: unsupported image with {image.shape[2]} channels; convert it to RGB or RGBA"
+                f"{path}: unsupported image with {image.shape[2]} channels; convert it to RGB or "
+                "RGBA"
             )
     return np.ascontiguousarray(image)
 
@@ -154,7 +156,8 @@ def _to_unit_float(image: np.ndarray, path: Path) -> np.ndarray:
     if image.dtype in (np.float32, np.float64):
         return np.clip(np.nan_to_num(image.astype(np.float32), nan=0.0), 0.0, 1.0)
     raise InputError(
-        f"{path}: unsupported image sample type {image.dtype}; convert it to 8- or 16-bit PNG or JPEG"
+        f"{path}: unsupported image sample type {image.dtype}; convert it to 8- or 16-bit PNG or "
+        "JPEG"
     )
 
 
@@ -189,7 +192,7 @@ def load_mask(path: str | Path, size: tuple[int, int]) -> np.ndarray:
     return mask
 
 
-def load_image(view) -> LoadedImage:
+def load_image(view: View) -> LoadedImage:
     """Decode a view's image to RGB in [0, 1] with its mask.
 
     An alpha channel is composited on white; when ``view.alpha_mask`` it also

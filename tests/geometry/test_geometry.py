@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from priorbake.errors import InputError, ShapeError
-from priorbake.geometry.cameras import backproject, pixel_rays, project
+from priorbake.geometry.cameras import (
+    backproject,
+    camera_centers,
+    pixel_offset,
+    pixel_rays,
+    project,
+)
 from priorbake.geometry.confidence import normalize_confidence
 from priorbake.geometry.fitting import fit_scale_shift, robust_fit_scale_shift, umeyama_sim3
 from priorbake.geometry.normals import normals_from_depth, orient_normals
@@ -256,10 +262,15 @@ def test_sample_bilinear_matches_hand_values():
 def test_shape_checks_name_the_argument():
     with pytest.raises(ShapeError, match=r"K: expected shape \(3, 3\), got \(3, 4\)"):
         pixel_rays(np.eye(3, 4), (4, 4))
-    with pytest.raises(ShapeError, match=r"depth: expected shape \(\?, \?\), got \(2, 2, 1\)"):
+    with pytest.raises(ShapeError, match=r"depth: expected shape \(H, W\), got \(2, 2, 1\)"):
         backproject(np.ones((2, 2, 1)), K)
     with pytest.raises(ShapeError, match="depth: expected a floating dtype, got int64"):
         normals_from_depth(np.ones((4, 4), dtype=np.int64), K)
+    # camera_centers raises ShapeError like its siblings (it raised a bare ValueError).
+    with pytest.raises(
+        ShapeError, match=r"cam_from_world: expected shape \(V, 3, 4\), got \(4, 4\)"
+    ):
+        camera_centers(np.eye(4))
 
 
 def test_look_at_points_the_optical_axis_and_keeps_up_up():
@@ -287,6 +298,14 @@ def test_relative_pose_maps_one_camera_frame_to_another():
     in_a = X @ a[:, :3].T + a[:, 3]
     in_b = X @ b[:, :3].T + b[:, 3]
     np.testing.assert_allclose(in_a @ R.T + t, in_b, atol=1e-12)
+
+
+def test_pixel_offset_moves_index_coordinates_to_pixel_centres():
+    # Index (j, i) = (2, 1) is the pixel whose centre is (2.5, 1.5).
+    np.testing.assert_array_equal(pixel_offset(0.5) @ [2.0, 1.0, 1.0], [2.5, 1.5, 1.0])
+    np.testing.assert_array_equal(pixel_offset(-0.5) @ pixel_offset(0.5), np.eye(3))
+    # K for index coordinates: the principal point moves by half a pixel, nothing else.
+    np.testing.assert_array_equal(pixel_offset(-0.5) @ K, K - [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
 
 
 @pytest.mark.filterwarnings("error::RuntimeWarning")

@@ -9,10 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from priorbake.bake.pipeline import prior_attrs
 from priorbake.errors import InputError
 from priorbake.geometry.cameras import pixel_rays
-from priorbake.models.base import Batch
+from priorbake.models.base import Batch, DepthKind
 from priorbake.models.preprocess import InputPolicy, plan_input
+from priorbake.models.registry import load_model
 from priorbake.models.spec.model import (
     SpecModel,
     builtin_specs,
@@ -181,6 +183,15 @@ def test_da2_dynamic_both_conventions(tmp_path, input_name, output_name, out_ran
     np.testing.assert_allclose(pred.depth_model[:, 2:-2], rgb[:, 2:-2, 0], rtol=0, atol=1e-4)
     flat = model.predict(np.full((H, W, 3), 0.3, np.float32), _K()).depth_model
     np.testing.assert_allclose(flat, 0.3, rtol=0, atol=1e-6)
+
+
+def test_a_model_is_a_context_manager_that_closes_its_session(tmp_path):
+    path = tmp_path / "da2.onnx"
+    da2_model(path)
+    with load_model("depth-anything-v2", weights=path) as model:
+        assert model.session.session is not None
+        model.predict(_ramp_image(), _K())
+    assert model.session.session is None
 
 
 def test_da2_unnormalisation_is_exact(tmp_path):
@@ -389,6 +400,10 @@ scale = 0.5
     )
     model = SpecModel.load(spec, path, "cpu")
     assert (model.name, model.depth_kind) == ("user-model", depth_kind)
+    assert model.depth_kind is DepthKind(depth_kind)
+    # The cache stores the plain string, as before DepthKind existed.
+    stored = prior_attrs(model)["depth"]["kind"]
+    assert type(stored) is str and stored == depth_kind
     rgb = np.random.default_rng(1).random((28, 42, 3), dtype=np.float32)
     pred = model.predict(rgb, _K(42, 28))
     np.testing.assert_allclose(pred.depth_model, 0.5 * (4.0 * rgb[..., 2] + 1.0), rtol=1e-6)

@@ -15,14 +15,16 @@ camera centres to the scene's.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from priorbake.bake.align import ALIGNMENT_MODES
+from priorbake.checks import check_shape
 from priorbake.errors import InputError, ShapeError
-from priorbake.models.base import Batch, BatchResult, PriorModel, ViewPrediction
+from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel, ViewPrediction
 from priorbake.models.onnx import OnnxModel, TensorSpec, check_contract, open_session, weights_info
 from priorbake.models.vggt.preprocess import (
     PATCH,
@@ -47,8 +49,10 @@ __all__ = [
     "PATCH",
     "PREPROCESS_MODES",
     "VGGT_SIZE",
+    "PassLayout",
     "Placement",
     "VGGTModel",
+    "VggtPass",
     "crop_geometry",
     "decode_pose_enc",
     "frames_first",
@@ -87,8 +91,7 @@ def quat_to_rotation(quat: np.ndarray) -> np.ndarray:
         (..., 3, 3) float64.
     """
     q = np.asarray(quat, dtype=np.float64)
-    if q.shape[-1:] != (4,):
-        raise ShapeError(f"quat: expected shape (..., 4), got {q.shape}")
+    check_shape("quat", q, "... 4")
     x, y, z, w = np.moveaxis(q, -1, 0)
     two_s = 2.0 / np.sum(q * q, axis=-1)
     rot = np.stack(
@@ -118,8 +121,7 @@ def decode_pose_enc(pose_enc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         centre ``-R^T t``), and fov (S, 2) float64 (fov_h, fov_w) of the input frame.
     """
     p = np.asarray(pose_enc, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 9:
-        raise ShapeError(f"pose_enc: expected shape (S, 9), got {p.shape}")
+    check_shape("pose_enc", p, "S 9")
     rot = quat_to_rotation(p[:, 3:7])
     return np.concatenate([rot, p[:, :3, None]], axis=2), p[:, 7:9].copy()
 
@@ -198,7 +200,8 @@ def input_layout(
         raise InputError(f"preprocess {preprocess!r} is not one of {', '.join(PREPROCESS_MODES)}")
     if preprocess == "crop" and height is not None:
         raise InputError(
-            f"preprocess 'crop' needs an export with a dynamic height; {path} has input_images {dims}: "
+            f"preprocess 'crop' needs an export with a dynamic height; {path} has input_images "
+            f"{dims}: "
             f"use 'pad'"
         )
     return preprocess, frames
@@ -207,7 +210,40 @@ def input_layout(
 # --------------------------------------------------------------------------- the model
 
 
-class VGGTModel(PriorModel):
+@dataclass(frozen=True)
+class PassLayout:
+    """Where one pass's views sit in its input.
+
+    ``indices``: the view indices fed, in order; ``placements``: each one's
+    :class:`Placement`; ``frames``: the frames fed (more than the views when a
+    fixed-frame export gets the last view repeated).
+    """
+
+    indices: list[int]
+    placements: list[Placement]
+    frames: int
+
+
+@dataclass
+class VggtPass:
+    """VGGT's record of one pass (``BatchResult.state``).
+
+    ``run`` fills ``outputs`` (the session's raw outputs) and ``layout`` (where
+    the views sit in the input frame); ``finish`` consumes ``outputs`` (sets it
+    to None) and reports ``placements`` (view index -> :meth:`Placement.as_dict`),
+    ``nonfinite`` (views whose prediction had NaN/Inf, blanked so that they fail)
+    and ``fov`` (view index -> (fov_h, fov_w) radians of the input frame, when the
+    export predicts cameras).
+    """
+
+    outputs: dict[str, np.ndarray] | None
+    layout: PassLayout
+    placements: dict[int, dict[str, Any]] = field(default_factory=dict)
+    nonfinite: list[int] = field(default_factory=list)
+    fov: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+class VGGTModel(PriorModel[VggtPass]):
     """VGGT from an ONNX export, run in windows of neighbouring views.
 
     Attributes:
@@ -220,7 +256,7 @@ class VGGTModel(PriorModel):
 
     name = "vggt"
     kind = "multiview"
-    depth_kind = "relative"
+    depth_kind = DepthKind.RELATIVE
     has_confidence = True
     allows_nan = False
 
@@ -356,9 +392,11 @@ class VGGTModel(PriorModel):
         if self.static_frames and n < self.static_frames:
             # A fixed-frame export gets the last view repeated; its copies are dropped.
             x = np.concatenate([x, np.repeat(x[-1:], self.static_frames - n, axis=0)])
-        return _Prepared(indices, x, placements)
+        return _Prepared(x, PassLayout(indices, placements, int(x.shape[0])))
 
-    def run(self, scene: Scene, batch: Batch, images) -> BatchResult:
+    def run(
+        self, scene: Scene, batch: Batch, images: _Prepared | dict[int, LoadedImage]
+    ) -> BatchResult[VggtPass]:
         prepared = images if isinstance(images, _Prepared) else self.prepare(scene, batch, images)
         wanted = [self.roles["depth"], self.roles["depth_conf"]]
         if "pose_enc" in self.roles:
@@ -366,22 +404,26 @@ class VGGTModel(PriorModel):
         before = self.session.seconds_in_run
         out = self.session.run({self.roles["images"]: prepared.tensor}, wanted)
         seconds = self.session.seconds_in_run - before
-        # finish needs where the views sit, not the input tensor: drop it now,
-        # so a pass waiting for the writer holds only its outputs.
-        layout = _Prepared(prepared.indices, None, prepared.placements, prepared.tensor.shape[0])
+        # finish needs where the views sit, not the input tensor: the state keeps
+        # only the layout, so a pass waiting for the writer holds only its outputs.
         result = BatchResult(
-            predictions={}, seconds_in_model=seconds, extras={"raw": out, "prepared": layout}
+            predictions={},
+            seconds_in_model=seconds,
+            state=VggtPass(outputs=out, layout=prepared.layout),
         )
         return result if isinstance(images, _Prepared) else self.finish(scene, batch, result)
 
-    def finish(self, scene: Scene, batch: Batch, result: BatchResult) -> BatchResult:
-        if "raw" not in result.extras:
+    def finish(
+        self, scene: Scene, batch: Batch, result: BatchResult[VggtPass]
+    ) -> BatchResult[VggtPass]:
+        state = result.state
+        if state is None or state.outputs is None:
             return result
-        out = result.extras.pop("raw")
-        prepared = result.extras.pop("prepared")
-        indices, placements = prepared.indices, prepared.placements
+        out, state.outputs = state.outputs, None
+        layout = state.layout
+        indices, placements = layout.indices, layout.placements
         n = len(indices)
-        frames = prepared.frames
+        frames = layout.frames
         depth = frames_first(out[self.roles["depth"]], frames, "depth")[:n]
         conf = frames_first(out[self.roles["depth_conf"]], frames, "depth_conf")[:n]
         if depth.shape != conf.shape:
@@ -402,19 +444,16 @@ class VGGTModel(PriorModel):
             predictions[i] = ViewPrediction(depth_model=d, confidence_raw=c)
 
         cams = None
-        extras: dict = {
-            "placements": {i: p.as_dict() for i, p in zip(indices, placements, strict=True)},
-            "nonfinite": nonfinite,
-        }
+        state.placements = {i: p.as_dict() for i, p in zip(indices, placements, strict=True)}
+        state.nonfinite = nonfinite
         if "pose_enc" in self.roles:
             pose = frames_first(out[self.roles["pose_enc"]], frames, "pose_enc")[:n]
             if np.isfinite(pose).all():
                 cam_from_world, fov = decode_pose_enc(pose)
                 cams = {i: cam_from_world[k] for k, i in enumerate(indices)}
-                extras["fov"] = {i: fov[k] for k, i in enumerate(indices)}
+                state.fov = {i: fov[k] for k, i in enumerate(indices)}
         result.predictions = predictions
         result.cam_from_world = cams
-        result.extras.update(extras)
         return result
 
     def close(self) -> None:
@@ -423,16 +462,10 @@ class VGGTModel(PriorModel):
 
 @dataclass
 class _Prepared:
-    """A pass's input tensor and where each view sits in it."""
+    """A pass's input tensor, (frames, 3, H, W), and where its views sit in it."""
 
-    indices: list[int]
-    tensor: np.ndarray | None
-    placements: list
-    frames: int = 0
-
-    def __post_init__(self) -> None:
-        if self.tensor is not None:
-            self.frames = int(self.tensor.shape[0])
+    tensor: np.ndarray
+    layout: PassLayout
 
 
 def _finite_in_view(values: np.ndarray, placement: Placement) -> bool:
