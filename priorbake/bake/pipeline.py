@@ -37,7 +37,7 @@ from priorbake.models.base import Batch, BatchResult, PriorModel
 from priorbake.scene.images import LoadedImage, load_image
 from priorbake.scene.types import Scene, View
 
-__all__ = ["BakeSummary", "bake", "prior_attrs", "scale_scene"]
+__all__ = ["BakeSummary", "bake", "bake_passes", "prior_attrs", "scale_scene"]
 
 _NOTE_UNALIGNED = (
     "not aligned to scene units (no sparse points{sim}): depth and alignment are NaN, "
@@ -474,3 +474,38 @@ def _window_attrs(previous: dict | None, seams: _ContextCheck, names: list[str])
             "max": float(values.max()) if values.size else None,
         },
     }
+
+
+def bake_passes(
+    original: Scene,
+    scene: Scene,
+    model: PriorModel,
+    prior,
+    todo: list[tuple[Batch, list[int]]],
+    summary: BakeSummary,
+    *,
+    prefetch: int = 1,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, int]:
+    """Run some passes and write their views through ``prior``, as :func:`bake` does.
+
+    For work units (:mod:`priorbake.distributed`): ``prior`` is anything with
+    :class:`PriorWriter`'s ``write_view`` and ``mark_failed``; nothing else of
+    the store is touched, so several processes may run passes of one prior at
+    once. ``todo`` holds (pass, views of it to write). ``summary`` gains the
+    written count, failures, alignment methods and time in the model.
+
+    Returns:
+        How many views got their normals from the model and from depth.
+    """
+    writer = _Writer(scene, model, prior, summary, progress)
+    writer.start()
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="priorbake-decode") as pool:
+        try:
+            _run_passes(original, scene, model, todo, writer, summary, prefetch, pool, {})
+        finally:
+            writer.inbox.put(None)
+            writer.join()
+    if writer.error is not None:
+        raise writer.error
+    return dict(writer.normal_sources)

@@ -14,6 +14,7 @@ from numcodecs import Blosc, blosc
 from zarr.codecs import BloscCodec, BytesCodec
 from zarr.storage import LocalStore
 
+from priorbake.cache.remote import zarr_store
 from priorbake.errors import InputError
 
 __all__ = [
@@ -53,7 +54,8 @@ def compressors(dtype: str) -> list:
 
 def open_group(path: Path, mode: str, *, consolidated: bool | None = None) -> zarr.Group:
     try:
-        return zarr.open_group(str(path), mode=mode, zarr_format=3, use_consolidated=consolidated)
+        store = zarr_store(path, read_only=mode == "r")
+        return zarr.open_group(store, mode=mode, zarr_format=3, use_consolidated=consolidated)
     except FileNotFoundError:
         raise InputError(
             f"{path}: no cache there; run `priorbake run` first or check the path"
@@ -69,7 +71,7 @@ def consolidate(path: Path) -> None:
     # store stays readable without it, so the warning is noise for users.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        zarr.consolidate_metadata(str(path))
+        zarr.consolidate_metadata(zarr_store(path))
 
 
 class _DirectChunks:

@@ -16,6 +16,7 @@ from priorbake.cli.evaluation import eval_
 from priorbake.cli.export import export
 from priorbake.cli.inspection import inspect
 from priorbake.cli.models import models
+from priorbake.cli.plan import plan
 from priorbake.cli.run import run
 from priorbake.cli.status import status
 
@@ -28,5 +29,5 @@ def main() -> None:
     """Bake geometric priors (depth, normals, confidence) for Gaussian-splatting trainers."""
 
 
-for _command in (run, inspect, status, confidence, export, eval_, demo, models):
+for _command in (run, plan, inspect, status, confidence, export, eval_, demo, models):
     main.add_command(_command)

@@ -8,6 +8,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from priorbake.cli.common import DEVICES, Interrupted, RateColumn, console, out, user_errors
+from priorbake.cli.scaleout import run_units, scaleout_options, scene_options, wants_units
 from priorbake.errors import InputError, RunFailed
 
 
@@ -18,9 +19,7 @@ from priorbake.errors import InputError, RunFailed
     required=True,
     help="vggt, depth-anything-v2, depth-anything-v2-metric, stablenormal, planesweep, or any name with --spec.",
 )
-@click.option(
-    "--scene", required=True, help="dataset/name under --data-root, or a path to a scene folder."
-)
+@scene_options
 @click.option(
     "--data-root",
     envvar="PRIORBAKE_DATA",
@@ -99,9 +98,11 @@ from priorbake.errors import InputError, RunFailed
 @click.option(
     "--dry-run", is_flag=True, help="Print the scene and the forward-pass plan; write nothing."
 )
+@scaleout_options
 def run(
     model_name,
     scene,
+    scenes_file,
     data_root,
     cache_dir,
     weights,
@@ -119,15 +120,17 @@ def run(
     undistort,
     force,
     dry_run,
+    **scaleout,
 ):
-    """Bake one model's priors for one scene into the cache."""
+    """Bake one model's priors for one scene, or a dataset over work units, into the cache."""
     from priorbake.bake.pipeline import bake
     from priorbake.cache.layout import store_path
+    from priorbake.distributed.plan import BakeRequest
     from priorbake.models.registry import load_model
-    from priorbake.scene import load_scene
+    from priorbake.scene import expand_scenes, load_scene
 
     with user_errors():
-        loaded = load_scene(scene, data_root, split=split, undistort=undistort)
+        scenes = expand_scenes(scene, scenes_file, data_root)
         options = {
             "max_frames": max_frames,
             "context": context,
@@ -136,6 +139,25 @@ def run(
             "resolution": resolution,
         }
         _check_options(model_name, spec, options)
+        if wants_units(scenes, cache_dir, scaleout["shard"], scaleout["executor"]):
+            request = BakeRequest(
+                model_name,
+                tuple(scenes),
+                cache_dir,
+                data_root,
+                weights,
+                spec,
+                device,
+                scale,
+                split,
+                prior_name,
+                undistort,
+                False,
+                {k: v for k, v in options.items() if v is not None},
+            )
+            bad = {"--force": force, "--confidence consistency": confidence_mode != "model"}
+            return run_units(request, bad, scaleout, dry_run=dry_run)
+        loaded = load_scene(scenes[0], data_root, split=split, undistort=undistort)
         model = load_model(model_name, weights=weights, device=device, spec=spec, options=options)
         fallback = getattr(getattr(model, "session", None), "fallback_message", None)
         for note in [*loaded.extras.get("warnings", []), *([fallback] if fallback else [])]:

@@ -26,6 +26,7 @@ __all__ = [
     "Scene",
     "View",
     "default_data_root",
+    "expand_scenes",
     "load_image",
     "load_scene",
     "read_image_size",
@@ -98,6 +99,56 @@ def resolve_scene(spec: str | Path, data_root: str | Path | None = None) -> tupl
         f"scene '{spec_str}' not found (tried {listed}; data root from {origin}); "
         f"pass --data-root or set {DATA_ENV} to the folder holding <dataset>/<scene>"
     )
+
+
+def expand_scenes(
+    specs: list[str] | tuple[str, ...],
+    scenes_file: str | Path | None = None,
+    data_root: str | Path | None = None,
+) -> list[str]:
+    """The scenes a dataset run names: ``--scene`` values, globs, and ``--scenes FILE`` lines.
+
+    A value with ``*``, ``?`` or ``[`` is a glob over folders under the data
+    root (``'dtu/*'``), expanded in sorted order; ``FILE`` holds one scene a
+    line (``#`` starts a comment). Order is kept, duplicates are dropped.
+
+    Returns:
+        Scene specs for :func:`load_scene`, in the order named.
+    """
+    wanted = list(specs)
+    if scenes_file is not None:
+        path = Path(scenes_file)
+        try:
+            lines = path.read_text().splitlines()
+        except OSError as exc:
+            raise InputError(f"--scenes {path}: cannot read it ({exc.strerror or exc})") from None
+        wanted += [line.split("#", 1)[0].strip() for line in lines]
+    root, origin = default_data_root(data_root)
+    found: list[str] = []
+    for spec in (s.strip() for s in wanted):
+        if not spec:
+            continue
+        if any(c in spec for c in "*?["):
+            base = Path(spec).expanduser()
+            matches = (
+                sorted(
+                    str(p)
+                    for p in Path(base.anchor).glob(str(base.relative_to(base.anchor)))
+                    if p.is_dir()
+                )
+                if base.is_absolute()
+                else sorted(str(p.relative_to(root)) for p in root.glob(spec) if p.is_dir())
+            )
+            if not matches:
+                raise InputError(
+                    f"--scene {spec!r}: no scene folder matches under {root} (data root from {origin})"
+                )
+            found += matches
+        else:
+            found.append(spec)
+    if not found:
+        raise InputError("no scene named: pass --scene dataset/name (repeatable) or --scenes FILE")
+    return list(dict.fromkeys(found))
 
 
 def load_scene(

@@ -281,6 +281,44 @@ class VGGTModel(PriorModel):
             static_frames=frames,
         )
 
+    @classmethod
+    def planner(
+        cls,
+        weights: Path | str | None = None,
+        *,
+        max_frames: int = DEFAULT_MAX_FRAMES,
+        context: int = 0,
+        preprocess: str | None = None,
+    ) -> VGGTModel:
+        """A VGGT that plans windows and nothing else: no ONNX session is opened.
+
+        When ``weights`` exists, only its graph (not its weights) is read, for the
+        declared frame count that clips ``max_frames`` as :meth:`load` does.
+        """
+        if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
+            raise InputError(f"--max-frames must be a whole number >= 1, got {max_frames!r}")
+        if isinstance(context, bool) or not isinstance(context, int) or context < 0:
+            raise InputError(f"--context must be a whole number >= 0, got {context!r}")
+        frames = None
+        if weights is not None and Path(weights).is_file():
+            import onnx
+
+            graph = onnx.load(str(weights), load_external_data=False).graph
+            inputs = [i for i in graph.input if i.name == _INPUT.names[0]] or list(graph.input)[:1]
+            if inputs:
+                dims = inputs[0].type.tensor_type.shape.dim
+                frames = (
+                    _static(dims[0].dim_value) if dims and dims[0].HasField("dim_value") else None
+                )
+        return cls(
+            None,
+            {},
+            preprocess=preprocess or "pad",
+            max_frames=max_frames,
+            context=context,
+            static_frames=frames,
+        )
+
     # ---- provenance
 
     def attrs(self) -> dict:

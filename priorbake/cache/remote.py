@@ -1,0 +1,132 @@
+"""Where a store lives: a local folder, or a URL on object storage (``s3://bucket/...``).
+
+Local stores keep priorbake's direct chunk path (:mod:`priorbake.cache.store`);
+a remote store goes through zarr's :class:`~zarr.storage.FsspecStore`, so
+every chunk is a zarr chunk key and a view is one object. Credentials and the
+endpoint come from the usual environment variables (``AWS_ACCESS_KEY_ID``,
+``AWS_SECRET_ACCESS_KEY``, ``AWS_DEFAULT_REGION``, ``AWS_ENDPOINT_URL`` for
+an S3-compatible service); the ``s3`` extra installs s3fs.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from priorbake.errors import InputError
+
+__all__ = [
+    "exists",
+    "is_remote",
+    "join",
+    "list_names",
+    "read_text",
+    "store_location",
+    "write_text",
+    "zarr_store",
+]
+
+
+def is_remote(location: str | Path) -> bool:
+    """Whether ``location`` is a URL (``s3://...``) rather than a local path."""
+    return isinstance(location, str) and "://" in location and not location.startswith("file://")
+
+
+def join(location: str | Path, *parts: str) -> str | Path:
+    if is_remote(location):
+        return "/".join([str(location).rstrip("/"), *parts])
+    return Path(location).joinpath(*parts)
+
+
+def store_location(cache_dir: str | Path, scene_id: str, split: str | None = None) -> str:
+    """``<cache-dir>/<dataset>/<scene>.zarr`` for a local folder or a URL (as a string)."""
+    from priorbake.cache.layout import store_path
+
+    if not is_remote(str(cache_dir)):
+        return str(store_path(cache_dir, scene_id, split))
+    local = store_path("", scene_id, split)
+    return join(str(cache_dir), *local.parts)
+
+
+def _storage_options() -> dict:
+    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    return {"endpoint_url": endpoint} if endpoint else {}
+
+
+def _filesystem(location: str):
+    try:
+        import fsspec
+
+        fs, path = fsspec.core.url_to_fs(location, **_storage_options())
+    except ImportError as exc:
+        raise InputError(
+            f"{location}: object storage needs the 's3' extra ({exc.name} is not installed): "
+            f"pip install 'priorbake[s3]'"
+        ) from None
+    return fs, path
+
+
+def zarr_store(location: str | Path, *, read_only: bool = False):
+    """What ``zarr.open_group`` takes: the path of a local store, an FsspecStore of a URL."""
+    if not is_remote(location):
+        return str(location)
+    from zarr.storage import FsspecStore
+
+    try:
+        return FsspecStore.from_url(
+            str(location), storage_options=_storage_options(), read_only=read_only
+        )
+    except ImportError as exc:
+        raise InputError(
+            f"{location}: object storage needs the 's3' extra ({exc.name} is not installed): "
+            f"pip install 'priorbake[s3]'"
+        ) from None
+
+
+def write_text(location: str | Path, text: str) -> None:
+    """Write a small file whole: renamed into place locally, one PUT remotely."""
+    if is_remote(location):
+        fs, path = _filesystem(str(location))
+        fs.pipe_file(path, text.encode())
+        return
+    path = Path(location)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def read_text(location: str | Path) -> str | None:
+    """A small file's text, or None when it does not exist."""
+    if is_remote(location):
+        fs, path = _filesystem(str(location))
+        try:
+            return fs.cat_file(path).decode()
+        except FileNotFoundError:
+            return None
+    try:
+        return Path(location).read_text()
+    except FileNotFoundError:
+        return None
+
+
+def list_names(location: str | Path, suffix: str) -> list[str]:
+    """Sorted names of the files directly in folder ``location`` that end with ``suffix``."""
+    if is_remote(location):
+        fs, path = _filesystem(str(location))
+        try:
+            entries = fs.ls(path, detail=False, refresh=True)
+        except FileNotFoundError:
+            return []
+        return sorted(p.rsplit("/", 1)[-1] for p in entries if p.endswith(suffix))
+    folder = Path(location)
+    if not folder.is_dir():
+        return []
+    return sorted(p.name for p in folder.iterdir() if p.name.endswith(suffix))
+
+
+def exists(location: str | Path) -> bool:
+    if is_remote(location):
+        fs, path = _filesystem(str(location))
+        return bool(fs.exists(path))
+    return Path(location).exists()

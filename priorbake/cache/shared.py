@@ -1,0 +1,387 @@
+"""Many writers, one store: work units of one prior written at once by different processes.
+
+The rules that make it safe:
+
+* The store, its cameras and the prior group are created once, by whichever
+  unit gets there first, under a creation lock (``fcntl.flock`` on a file in
+  the store); creation is idempotent, so the others find them made and only
+  check that they are the same scene and the same provenance.
+* A unit writes only its own views' chunks (and ``done`` last, per view) and
+  one record of its own, ``priors/<prior>/units/<unit>.json``, whole; it never
+  writes shared metadata (no attribute of the store or the group).
+* Each unit runs under its own lock (``fcntl.flock`` on
+  ``priors/<prior>/units/<unit>.lock``, not blocking), so two runs of the same
+  unit exclude each other and different units do not.
+* :func:`finish_prior`, run once after the last unit (or by
+  ``priorbake status --finish``), derives the group's summary attributes
+  from the ``done`` array and the unit records and consolidates the metadata.
+
+A remote store (``s3://``) has no file locks: there the driver or the job
+array hands every unit to exactly one worker, and creation and finishing run
+on the driver.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+from contextlib import contextmanager
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from priorbake import __version__
+from priorbake.cache import remote
+from priorbake.cache.layout import (
+    ARRAY_DTYPES,
+    FORMAT,
+    VERSION,
+    check_version,
+    validate_prior_attrs,
+    validate_root_attrs,
+)
+from priorbake.cache.store import compressors, consolidate, open_group, read_flags
+from priorbake.cache.writer import PROVENANCE_KEYS, PriorWriter
+from priorbake.errors import CacheLockedError, InputError
+from priorbake.scene.types import Scene
+
+__all__ = ["SharedStore", "finish_prior", "read_unit_records"]
+
+_CREATE_LOCK = "priorbake.create.lock"
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def _safe(key: str) -> str:
+    return key.replace("/", "__").replace(":", "--")
+
+
+@contextmanager
+def _flock(path: Path, *, blocking: bool, what: str):
+    """An exclusive ``fcntl.flock`` on ``path``, released when the process dies."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+        except BlockingIOError:
+            raise CacheLockedError(
+                f"{what} is being baked by another running priorbake ({path}); wait for it to finish"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, json.dumps({"pid": os.getpid()}).encode())
+        yield
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def _creation_lock(location):
+    if remote.is_remote(location):
+        yield
+        return
+    with _flock(Path(location) / _CREATE_LOCK, blocking=True, what=str(location)):
+        yield
+
+
+def _made(priors, name: str) -> bool:
+    return name in priors and "priorbake_prior" in priors[name].attrs
+
+
+class _StoreInfo:
+    """What :class:`PriorWriter` needs of its store."""
+
+    def __init__(self, location, group):
+        self.path = location if remote.is_remote(location) else Path(location)
+        self.group = group
+        self.names = list(group["cameras"].attrs["names"])
+        self.sizes = np.asarray(group["cameras/sizes"][...])
+
+
+class SharedStore:
+    """A store that work units write into at once.
+
+    Args:
+        location: the ``.zarr`` folder or URL.
+        scene: the scene, with views at the stored resolution (already scaled).
+        scale: the resolution scale, recorded as :class:`CacheWriter` does.
+    """
+
+    def __init__(self, location: str | Path, scene: Scene, *, scale: float = 1.0):
+        self.location = str(location)
+        self.scene = scene
+        self.scale = float(scale)
+        self.info: _StoreInfo | None = None
+
+    def _scene_attrs(self) -> dict:
+        scene = self.scene
+        return {
+            "id": scene.id,
+            "layout": scene.layout,
+            "source": str(scene.root),
+            "image_dir": str(scene.image_dir),
+            "images_digest": scene.images_digest(),
+            "num_views": len(scene.views),
+            "scale": self.scale,
+            "split": scene.split,
+            "has_sparse": scene.has_sparse,
+        }
+
+    def _exists(self) -> bool:
+        """Whether the store is made: its root attributes, written last, are there."""
+        if not remote.exists(remote.join(self.location, "zarr.json")):
+            return False
+        return "priorbake" in open_group(self.location, "r", consolidated=False).attrs
+
+    def open(self) -> SharedStore:
+        """Create the store if it is not there (once, under the creation lock), else check it."""
+        if not self._exists():
+            with _creation_lock(self.location):
+                if not self._exists():
+                    self._create()
+        group = open_group(self.location, "r+", consolidated=False)
+        attrs = dict(group.attrs.get("priorbake", {}))
+        check_version(attrs, self.location)
+        validate_root_attrs(attrs, self.location)
+        self.info = _StoreInfo(self.location, group)
+        self._check_same_scene(attrs)
+        return self
+
+    def _create(self) -> None:
+        scene = self.scene
+        if not scene.views:
+            raise InputError(f"scene {scene.id}: no views to write")
+        if not remote.is_remote(self.location):
+            Path(self.location).mkdir(parents=True, exist_ok=True)
+        group = open_group(self.location, "a")
+        now = _now()
+        root = {
+            "format": FORMAT,
+            "version": VERSION,
+            "scene": self._scene_attrs(),
+            "writer": {"name": "priorbake", "version": __version__},
+            "created": now,
+            "updated": now,
+        }
+        validate_root_attrs(root, self.location)
+        cams = group.require_group("cameras")
+        cams.attrs["names"] = [v.name for v in scene.views]
+        sizes = np.array([v.size for v in scene.views], dtype=np.int32)
+        K = np.stack([np.asarray(v.K, dtype=np.float64) for v in scene.views])
+        cfw = np.stack([np.asarray(v.cam_from_world, dtype=np.float64) for v in scene.views])
+        for name, data in (("sizes", sizes), ("K", K), ("cam_from_world", cfw)):
+            arr = cams.create_array(
+                name, shape=data.shape, dtype=data.dtype, chunks=data.shape, overwrite=True
+            )
+            arr[...] = data
+        group.require_group("priors")
+        # The root attributes last: a store is there (zarr.json with the stamp)
+        # only once its cameras are.
+        group.attrs["priorbake"] = root
+
+    def _check_same_scene(self, attrs: dict) -> None:
+        stored = attrs["scene"]
+        problem = None
+        if self.info.names != [v.name for v in self.scene.views]:
+            problem = f"its {len(self.info.names)} views are not this scene's {len(self.scene.views)} views"
+        elif stored["images_digest"] != self.scene.images_digest():
+            problem = "the images changed since it was written"
+        elif float(stored["scale"]) != self.scale:
+            problem = f"it stores maps at --scale {stored['scale']}, not {self.scale}"
+        if problem is not None:
+            raise InputError(
+                f"{self.location}: {problem}; rebake it serially with --force, or use another --cache-dir"
+            )
+
+    def prior(
+        self, name: str, attrs: dict, *, has_depth: bool = True, has_confidence: bool = False
+    ) -> PriorWriter:
+        """The prior group ``name``, created (once, under the creation lock) if absent."""
+        if self.info is None:
+            self.open()
+        priors = self.info.group["priors"]
+        # A group is made only once its attributes are written (they come last),
+        # so one without them is still being created: wait for the creator.
+        if not _made(priors, name):
+            with _creation_lock(self.location):
+                group = open_group(self.location, "r+", consolidated=False)
+                self.info = _StoreInfo(self.location, group)
+                if not _made(group["priors"], name):
+                    self._create_prior(group["priors"], name, attrs, has_depth, has_confidence)
+                    group = open_group(self.location, "r+", consolidated=False)
+                    self.info = _StoreInfo(self.location, group)
+                priors = group["priors"]
+        existing = dict(priors[name].attrs.get("priorbake_prior", {}))
+        differs = [k for k in PROVENANCE_KEYS if existing.get(k) != attrs.get(k)]
+        if differs:
+            raise InputError(
+                f"{self.location}: prior '{name}' was written with other {', '.join(differs)}; "
+                f"rebake it serially with --force, or pass --name to keep both"
+            )
+        return PriorWriter(self.info, priors[name])
+
+    def _create_prior(self, priors, name, attrs, has_depth, has_confidence) -> None:
+        sizes = self.info.sizes
+        n = len(sizes)
+        width, height = int(sizes[:, 0].max()), int(sizes[:, 1].max())
+        arrays = ["normal", "alignment", "done"]
+        if has_depth:
+            arrays = ["depth", "depth_model", *arrays]
+        if has_confidence:
+            arrays += ["confidence", "confidence_raw"]
+        arrays = sorted(arrays)
+        now = _now()
+        full = {
+            **attrs,
+            "arrays": arrays,
+            "status": "partial",
+            "failed": {},
+            "created": now,
+            "updated": now,
+        }
+        validate_prior_attrs(full, remote.join(self.location, "priors", name))
+        group = priors.require_group(name)
+        for array in arrays:
+            dtype = ARRAY_DTYPES[array]
+            if array == "normal":
+                shape, chunks = (n, height, width, 3), (1, height, width, 3)
+            elif array == "alignment":
+                shape, chunks = (n, 3), (1, 3)
+            elif array == "done":
+                shape, chunks = (n,), (1,)
+            else:
+                shape, chunks = (n, height, width), (1, height, width)
+            group.create_array(
+                array,
+                shape=shape,
+                dtype=dtype,
+                chunks=chunks,
+                fill_value=False if dtype == "bool" else np.nan,
+                compressors=compressors(dtype),
+                overwrite=True,  # what a creator that died part way left
+            )
+        group.attrs["priorbake_prior"] = full
+
+    @contextmanager
+    def unit_lock(self, prior: str, unit: str):
+        """Exclusive, non-blocking: a second run of ``unit`` raises :class:`CacheLockedError`."""
+        if remote.is_remote(self.location):
+            yield
+            return
+        path = Path(self.location) / "priors" / prior / "units" / f"{_safe(unit)}.lock"
+        with _flock(path, blocking=False, what=f"unit {unit}"):
+            yield
+
+    def has_record(self, prior: str, unit: str) -> bool:
+        where = remote.join(self.location, "priors", prior, "units", f"{_safe(unit)}.json")
+        return remote.read_text(where) is not None
+
+    def write_record(self, prior: str, unit: str, record: dict) -> None:
+        """The unit's own record (no time stamps: a unit run twice writes the same bytes)."""
+        text = json.dumps(record, sort_keys=True, indent=1) + "\n"
+        where = remote.join(self.location, "priors", prior, "units", f"{_safe(unit)}.json")
+        remote.write_text(where, text)
+
+
+def read_unit_records(location: str | Path, prior: str) -> list[dict]:
+    """Every unit record of a prior group, sorted by unit key."""
+    folder = remote.join(str(location), "priors", prior, "units")
+    records = []
+    for name in remote.list_names(folder, ".json"):
+        text = remote.read_text(remote.join(folder, name))
+        if text:
+            records.append(json.loads(text))
+    return sorted(records, key=lambda r: r["unit"])
+
+
+def finish_prior(location: str | Path, prior: str) -> dict:
+    """Derive a prior group's summary attributes from its arrays and unit records.
+
+    ``status`` from the ``done`` array; ``failed`` (views not done whose last
+    unit failed them), the alignment methods and the normals' source from the
+    unit records. Then the store's metadata is consolidated. Run it once
+    after the last unit; running it again gives the same attributes.
+
+    Returns:
+        ``{"status", "done", "total", "failed", "units"}``.
+    """
+    location = str(location)
+    with _creation_lock(location):
+        group = open_group(location, "r+", consolidated=False)
+        if "priors" not in group or prior not in group["priors"]:
+            raise InputError(f"{location}: no prior '{prior}' to finish")
+        pgroup = group["priors"][prior]
+        attrs = dict(pgroup.attrs["priorbake_prior"])
+        done = read_flags(pgroup["done"])
+        names = list(group["cameras"].attrs["names"])
+        records = read_unit_records(location, prior)
+        methods: dict[str, int] = {}
+        failed: dict[str, str] = {}
+        normal_sources: dict[str, int] = {}
+        for record in records:
+            for method, count in record.get("methods", {}).items():
+                methods[method] = methods.get(method, 0) + count
+            for view, reason in record.get("failed", {}).items():
+                failed[view] = reason
+            for source, count in record.get("normal_sources", {}).items():
+                normal_sources[source] = normal_sources.get(source, 0) + count
+        index = {n: i for i, n in enumerate(names)}
+        failed = {v: r for v, r in sorted(failed.items()) if not done[index[v]]}
+        depth = dict(attrs["depth"])
+        if depth["kind"] not in ("scene", "none"):
+            depth.update(_alignment_attrs(depth["kind"], methods))
+        normal = dict(attrs["normal"])
+        if normal_sources:
+            normal["source"] = "model" if normal_sources.get("model") else "depth"
+        status = "complete" if bool(done.all()) else "partial"
+        attrs.update(
+            {
+                "depth": depth,
+                "normal": normal,
+                "failed": failed,
+                "status": status,
+                "updated": _now(),
+            }
+        )
+        validate_prior_attrs(attrs, remote.join(location, "priors", prior))
+        pgroup.attrs["priorbake_prior"] = attrs
+        root = dict(group.attrs["priorbake"])
+        root["updated"] = attrs["updated"]
+        group.attrs["priorbake"] = root
+        consolidate(location)
+    return {
+        "status": status,
+        "done": int(done.sum()),
+        "total": len(names),
+        "failed": failed,
+        "units": len(records),
+    }
+
+
+def _alignment_attrs(kind: str, methods: dict[str, int]) -> dict:
+    """The ``depth`` section's alignment keys, as the serial bake derives them."""
+    out: dict = {}
+    aligned = [m for m in ("sparse", "sim3") if methods.get(m)]
+    unaligned = methods.get("none", 0)
+    if aligned and not unaligned:
+        out["aligned"], out["units"] = (aligned[0] if len(aligned) == 1 else "partial"), "scene"
+    elif aligned:
+        out["aligned"], out["units"] = "partial", "scene"
+    else:
+        out["aligned"], out["units"] = "none", "model"
+    if unaligned:
+        sim = ", no predicted cameras" if kind != "relative" else ", no usable similarity"
+        out["note"] = (
+            f"{unaligned} views not aligned to scene units (no sparse points{sim}): depth and "
+            "alignment are NaN, the model's output is kept in depth_model"
+        )
+    out["alignment"] = {
+        "views": dict(sorted(methods.items())),
+        "space": "inverse_depth" if kind == "disparity" else "depth",
+        "rmse_units": "scene",
+    }
+    return out

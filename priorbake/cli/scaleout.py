@@ -1,0 +1,221 @@
+"""`priorbake run` over work units: several scenes, shards, and the local, Ray and SLURM executors.
+
+`cli/run.py` keeps the serial bake of one scene; a run that names several
+scenes, a shard, an executor other than local, or a remote cache comes here.
+"""
+
+from __future__ import annotations
+
+import click
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from priorbake.cli.common import RateColumn, console, out
+
+__all__ = ["print_units", "run_units", "scaleout_options", "scene_options", "wants_units"]
+
+EXECUTORS = ["local", "ray", "slurm"]
+
+
+def scene_options(f):
+    """``--scene`` (repeatable, globs) and ``--scenes FILE``."""
+    f = click.option(
+        "--scenes",
+        "scenes_file",
+        type=click.Path(dir_okay=False),
+        help="File of scenes, one a line (# comments), added to --scene.",
+    )(f)
+    return click.option(
+        "--scene",
+        "scene",
+        multiple=True,
+        help="dataset/name under --data-root, a scene folder, or a glob ('dtu/*'); repeatable.",
+    )(f)
+
+
+def scaleout_options(f):
+    """The options of a bake over work units (shards and executors)."""
+    options = [
+        click.option(
+            "--shard", help="Run shard K/N of the bake's units (what one array task runs)."
+        ),
+        click.option(
+            "--executor",
+            type=click.Choice(EXECUTORS),
+            default="local",
+            show_default=True,
+            help="Where units run: this process, a Ray cluster, or a SLURM job array.",
+        ),
+        click.option(
+            "--ray-address",
+            help="Ray cluster to join ('auto', 'ray://host:10001') [default: a local Ray for the run].",
+        ),
+        click.option(
+            "--workers",
+            type=click.IntRange(min=1),
+            default=2,
+            show_default=True,
+            help="Ray: actors, each with its own model session.",
+        ),
+        click.option(
+            "--gpus-per-worker", type=click.FloatRange(min=0), default=0.0, show_default=True
+        ),
+        click.option(
+            "--cpus-per-worker", type=click.FloatRange(min=0), default=1.0, show_default=True
+        ),
+        click.option("--slurm-partition", help="SLURM: the partition to submit to."),
+        click.option("--slurm-gpus", type=click.IntRange(min=0), default=1, show_default=True),
+        click.option(
+            "--slurm-time",
+            type=click.IntRange(min=1),
+            default=240,
+            show_default=True,
+            help="SLURM: minutes per array task.",
+        ),
+        click.option(
+            "--shards",
+            type=click.IntRange(min=1),
+            default=8,
+            show_default=True,
+            help="SLURM: array tasks (each runs --shard K/N).",
+        ),
+        click.option(
+            "--slurm-folder",
+            type=click.Path(file_okay=False),
+            help="SLURM: logs and submission files [default: <cache-dir>/.slurm, or ./slurm for a remote cache].",
+        ),
+        click.option("--no-wait", is_flag=True, help="SLURM: submit and return."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def wants_units(scenes: list[str], cache_dir: str, shard, executor: str) -> bool:
+    from priorbake.cache.remote import is_remote
+
+    return len(scenes) > 1 or shard is not None or executor != "local" or is_remote(cache_dir)
+
+
+def print_units(units, *, as_json: bool) -> None:
+    from priorbake.distributed.units import unit_record
+
+    if as_json:
+        import json
+
+        for unit in units:
+            out.print(json.dumps(unit_record(unit)), markup=False, highlight=False)
+        return
+    stores = sorted({u.store for u in units})
+    views = sum(len(u.write) for u in units)
+    out.print(f"{len(units)} units over {len(stores)} stores, {views} views to write")
+    for unit in units:
+        context = len(unit.run) - len(unit.write)
+        out.print(
+            escape(
+                f"  {unit.key}: {len(unit.passes)} passes, writes {len(unit.write)}"
+                + (f" + context {context}" if context else "")
+                + f" -> {unit.store}"
+            )
+        )
+
+
+def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
+    """Plan the bake, pick the shard, run it on the chosen executor, report."""
+    from priorbake.distributed.plan import plan_bake
+    from priorbake.distributed.units import parse_shard, select_shard
+    from priorbake.errors import InputError, RunFailed
+
+    for flag, bad in scenes_args.items():
+        if bad:
+            raise InputError(
+                f"{flag} applies to a serial bake of one scene; drop it for a bake over work units"
+            )
+    shard = parse_shard(opts["shard"]) if opts["shard"] else None
+    units = plan_bake(request)
+    mine = select_shard(units, shard)
+    if dry_run:
+        print_units(mine, as_json=False)
+        return
+    executor = opts["executor"]
+    console.print(
+        f"{len(request.scenes)} scenes, {len(units)} units"
+        + (f", shard {opts['shard']}: {len(mine)} units" if shard else "")
+        + f" on {executor}"
+    )
+    if executor == "slurm":
+        from priorbake.distributed.slurm import SlurmOptions, submit_shards
+
+        report = submit_shards(
+            request,
+            SlurmOptions(
+                partition=opts["slurm_partition"],
+                gpus=opts["slurm_gpus"],
+                minutes=opts["slurm_time"],
+                shards=opts["shards"],
+                folder=opts["slurm_folder"],
+            ),
+            wait=not opts["no_wait"],
+            on_line=lambda line: console.print(escape(line)),
+        )
+        for line in report:
+            out.print(escape(line))
+        return
+    total = sum(len(u.write) for u in mine)
+    results = []
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        RateColumn(),
+        TextColumn("eta"),
+        TimeRemainingColumn(),
+        console=console,
+    ) as progress:
+        task = progress.add_task(request.model, total=total)
+
+        def on_unit(result) -> None:
+            progress.advance(task, result.written + result.skipped)
+            results.append(result)
+
+        if executor == "ray":
+            from priorbake.distributed.ray_executor import RayOptions, run_ray
+
+            run_ray(
+                request,
+                mine,
+                RayOptions(
+                    address=opts["ray_address"],
+                    workers=opts["workers"],
+                    gpus_per_worker=opts["gpus_per_worker"],
+                    cpus_per_worker=opts["cpus_per_worker"],
+                ),
+                on_unit=on_unit,
+            )
+        else:
+            from priorbake.distributed.local import run_local
+
+            run_local(request, mine, on_unit=on_unit)
+    from priorbake.distributed.local import finish_done
+
+    finished = finish_done(mine, always=shard is None)
+    written = sum(r.written for r in results)
+    skipped = sum(r.skipped for r in results)
+    failed = {f"{r.unit} {v}": why for r in results for v, why in r.failed.items()}
+    out.print(
+        f"{len(results)} units: {written} views written, {skipped} already done, {len(failed)} failed"
+    )
+    for (location, prior), info in finished.items():
+        out.print(
+            escape(f"  {location} {prior}: {info['done']}/{info['total']} done, {info['status']}")
+        )
+    if shard is not None and not finished:
+        out.print("  other shards still to run: the last shard to end finishes each store")
+    for view, why in failed.items():
+        out.print(escape(f"  failed {view}: {why}"))
+    if failed:
+        raise RunFailed(
+            f"{len(failed)} views failed (listed above; the others are written): fix the cause "
+            f"and rerun to retry them",
+            list(failed),
+        )

@@ -1,0 +1,54 @@
+"""The local executor: units one after another in this process, then the finishing step."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from priorbake.cache.shared import finish_prior
+from priorbake.distributed.plan import BakeRequest
+from priorbake.distributed.units import WorkUnit
+from priorbake.distributed.worker import UnitResult, UnitRunner
+
+__all__ = ["finish_done", "run_local"]
+
+
+def run_local(
+    request: BakeRequest,
+    units: list[WorkUnit],
+    *,
+    on_unit: Callable[[UnitResult], None] | None = None,
+    progress: Callable[[int], None] | None = None,
+    model=None,
+) -> list[UnitResult]:
+    """Run ``units`` here with one model session; returns their results in order."""
+    runner = UnitRunner(request, model=model)
+    results = []
+    try:
+        for unit in units:
+            result = runner.run(unit, progress=progress)
+            results.append(result)
+            if on_unit is not None:
+                on_unit(result)
+    finally:
+        if model is None:
+            runner.close()
+    return results
+
+
+def finish_done(units: list[WorkUnit], *, always: bool = False) -> dict[tuple[str, str], dict]:
+    """The finishing step of each (store, prior) the units wrote into.
+
+    ``always``: finish every one (the driver of a whole bake, after its last
+    unit); otherwise only those whose every view is done, so that the shard
+    that happens to end last finishes the store (finishing twice is harmless).
+    """
+    from priorbake.cache.store import open_group, read_flags
+
+    finished = {}
+    for location, prior in sorted({(u.store, u.prior) for u in units}):
+        if not always:
+            group = open_group(location, "r", consolidated=False)
+            if not bool(read_flags(group["priors"][prior]["done"]).all()):
+                continue
+        finished[(location, prior)] = finish_prior(location, prior)
+    return finished

@@ -1,0 +1,262 @@
+"""Work units, shards, scene selection and many writers on one store (local executor)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from priorbake.cache.reader import open_cache
+from priorbake.cache.shared import SharedStore
+from priorbake.cli import main
+from priorbake.distributed.local import finish_done, run_local
+from priorbake.distributed.plan import BakeRequest, plan_bake
+from priorbake.distributed.units import parse_shard, select_shard
+from priorbake.errors import CacheLockedError, InputError
+from priorbake.models.vggt.windows import plan_windows
+from priorbake.scene import expand_scenes, load_scene
+from tests.distributed.conftest import SCENES, assert_stores_equal, model_options
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def request(dataset, model, cache, **kwargs) -> BakeRequest:
+    return BakeRequest(
+        model,
+        SCENES,
+        str(cache),
+        str(dataset["data"]),
+        str(dataset["weights"][model]),
+        options=model_options(model),
+        **kwargs,
+    )
+
+
+def test_plan_json_lists_windows_without_weights(dataset):
+    result = CliRunner().invoke(
+        main,
+        [
+            "plan",
+            "--model",
+            "vggt",
+            "--scene",
+            "dtu/*",
+            "--data-root",
+            str(dataset["data"]),
+            "--max-frames",
+            "3",
+            "--context",
+            "1",
+            "--json",
+            "--weights",
+            "absent.onnx",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    units = [json.loads(line) for line in result.output.splitlines()]
+    for name in SCENES:
+        scene = load_scene(name, dataset["data"])
+        names = [v.name for v in scene.views]
+        cams = np.stack([v.cam_from_world for v in scene.views])
+        expected = plan_windows(cams, 3, 1, names)
+        mine = [u for u in units if u["scene"] == name]
+        assert [u["unit"] for u in mine] == [f"{name}:vggt:{k:04d}" for k in range(len(expected))]
+        for unit, batch in zip(mine, expected, strict=True):
+            assert unit["write"] == [names[i] for i in batch.write]
+            assert unit["run"] == [names[i] for i in batch.run]
+            assert unit["store"].endswith(f"{name}.zarr")
+
+
+def test_shards_partition_the_units(dataset):
+    units = plan_bake(request(dataset, "depth-anything-v2", "c", unit_views=2))
+    assert len(units) == 6
+    keys = [[u.key for u in select_shard(units, (k, 4))] for k in range(1, 5)]
+    assert sorted(sum(keys, [])) == sorted(u.key for u in units)
+    assert keys[0] == [units[0].key, units[4].key]
+    assert keys == [
+        [
+            u.key
+            for u in select_shard(
+                plan_bake(request(dataset, "depth-anything-v2", "c", unit_views=2)), (k, 4)
+            )
+        ]
+        for k in range(1, 5)
+    ]
+
+
+@pytest.mark.parametrize("text", ["3", "0/4", "5/4", "a/b"])
+def test_bad_shard(text):
+    with pytest.raises(InputError, match="--shard"):
+        parse_shard(text)
+
+
+def test_scene_selection(dataset, tmp_path):
+    listing = tmp_path / "scenes.txt"
+    listing.write_text("# a dataset\ndtu/scan2\n\ndtu/scan1  # again\n")
+    data = dataset["data"]
+    assert expand_scenes(["dtu/*"], None, data) == ["dtu/scan1", "dtu/scan2"]
+    assert expand_scenes(["dtu/scan2"], listing, data) == ["dtu/scan2", "dtu/scan1"]
+    with pytest.raises(InputError, match=r"--scene 'tnt/\*': no scene folder matches"):
+        expand_scenes(["tnt/*"], None, data)
+    with pytest.raises(InputError, match="--scenes .*missing.txt: cannot read it"):
+        expand_scenes([], tmp_path / "missing.txt", data)
+
+
+@pytest.mark.parametrize("model", ["depth-anything-v2", "vggt"])
+def test_cli_dataset_run_equals_serial(dataset, serial_stores, tmp_path, model):
+    args = [
+        "run",
+        "--model",
+        model,
+        "--scene",
+        "dtu/*",
+        "--data-root",
+        str(dataset["data"]),
+        "--cache-dir",
+        str(tmp_path),
+        "--weights",
+        str(dataset["weights"][model]),
+    ]
+    if model == "vggt":
+        args += ["--max-frames", "3", "--context", "1"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    for name in SCENES:
+        store = tmp_path / f"{name}.zarr"
+        assert_stores_equal(store, serial_stores[(model, name)])
+        prior = open_cache(store).prior(model)
+        assert prior.attrs["status"] == "complete"
+        serial = open_cache(serial_stores[(model, name)]).prior(model).attrs
+        assert prior.attrs["depth"]["alignment"] == serial["depth"]["alignment"]
+
+
+def test_shards_in_two_processes_at_once_equal_serial(dataset, serial_stores, tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    base = [
+        sys.executable,
+        "-m",
+        "priorbake",
+        "run",
+        "--model",
+        "vggt",
+        "--scene",
+        "dtu/scan1",
+        "--data-root",
+        str(dataset["data"]),
+        "--cache-dir",
+        str(tmp_path),
+        "--weights",
+        str(dataset["weights"]["vggt"]),
+        "--max-frames",
+        "3",
+        "--context",
+        "1",
+    ]
+    procs = [
+        subprocess.Popen([*base, "--shard", f"{k}/2"], env=env, stderr=subprocess.PIPE, text=True)
+        for k in (1, 2)
+    ]
+    for proc in procs:
+        assert proc.wait(timeout=120) == 0, proc.stderr.read()
+    store = tmp_path / "dtu" / "scan1.zarr"
+    assert_stores_equal(store, serial_stores[("vggt", "dtu/scan1")])
+    result = CliRunner().invoke(main, ["status", str(store), "--prior", "vggt", "--finish"])
+    assert result.exit_code == 0 and "6/6 views done, complete" in result.output
+
+
+def test_unit_lock_excludes_the_same_unit_only(dataset, tmp_path):
+    req = request(dataset, "depth-anything-v2", tmp_path, unit_views=3)
+    units = [u for u in plan_bake(req) if u.scene_id == "dtu/scan1"]
+    store = SharedStore(units[0].store, load_scene("dtu/scan1", dataset["data"])).open()
+    with store.unit_lock(units[0].prior, units[0].key):
+        with pytest.raises(CacheLockedError, match=f"unit {units[0].key} is being baked"):
+            run_local(req, units[:1])
+        assert run_local(req, units[1:])[0].written == 3
+
+
+def test_unit_run_twice_writes_identical_bytes(dataset, tmp_path):
+    req = request(dataset, "vggt", tmp_path)
+    units = plan_bake(req)[:2]
+    run_local(req, units)
+    store = Path(units[0].store)
+
+    def files():
+        return {p.relative_to(store): p.read_bytes() for p in store.rglob("*") if p.is_file()}
+
+    before = files()
+    for record in (store / "priors" / "vggt" / "units").glob("*.json"):
+        record.unlink()  # a unit with no record runs again whole
+    again = run_local(req, units)
+    assert [r.written for r in again] == [len(u.write) for u in units]
+    assert files() == before
+    assert run_local(req, units)[0].skipped == len(units[0].write)
+
+
+def test_finish_derives_the_summary_from_arrays(dataset, serial_stores, tmp_path):
+    req = request(dataset, "depth-anything-v2", tmp_path, unit_views=2)
+    units = [u for u in plan_bake(req) if u.scene_id == "dtu/scan1"]
+    run_local(req, units[:2])
+    assert finish_done(units) == {}  # not every view done: left to the last shard
+    partial = finish_done(units, always=True)[(units[0].store, "depth-anything-v2")]
+    assert (partial["status"], partial["done"]) == ("partial", 4)
+    run_local(req, units[2:])
+    info = finish_done(units)[(units[0].store, "depth-anything-v2")]
+    assert (info["status"], info["done"], info["units"]) == ("complete", 6, 3)
+    attrs = open_cache(units[0].store).prior("depth-anything-v2").attrs
+    serial = (
+        open_cache(serial_stores[("depth-anything-v2", "dtu/scan1")])
+        .prior("depth-anything-v2")
+        .attrs
+    )
+    for key in ("depth", "normal", "failed", "status"):
+        assert attrs[key] == serial[key]
+
+
+def test_force_is_refused_over_units(dataset, tmp_path):
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            "--model",
+            "depth-anything-v2",
+            "--scene",
+            "dtu/*",
+            "--data-root",
+            str(dataset["data"]),
+            "--cache-dir",
+            str(tmp_path),
+            "--force",
+        ],
+    )
+    assert result.exit_code == 2
+    assert "Error: --force applies to a serial bake of one scene" in result.output
+
+
+def test_ray_not_installed_is_one_line(dataset, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            "--model",
+            "depth-anything-v2",
+            "--scene",
+            "dtu/scan1",
+            "--data-root",
+            str(dataset["data"]),
+            "--cache-dir",
+            str(tmp_path),
+            "--executor",
+            "ray",
+        ],
+    )
+    assert result.exit_code == 2
+    assert result.output.splitlines()[-1] == (
+        "Error: --executor ray needs Ray, which is not installed: pip install 'priorbake[ray]'"
+    )
