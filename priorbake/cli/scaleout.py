@@ -146,7 +146,7 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
     if executor == "slurm":
         from priorbake.distributed.slurm import SlurmOptions, submit_shards
 
-        report = submit_shards(
+        report, _ = submit_shards(
             request,
             SlurmOptions(
                 partition=opts["slurm_partition"],
