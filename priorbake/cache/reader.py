@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from priorbake.cache import remote
 from priorbake.cache.layout import (
     READABLE_MAJORS,
     check_version,
@@ -32,16 +33,20 @@ _MAPS = ("depth", "depth_model", "confidence", "confidence_raw", "normal")
 
 
 def open_cache(path: str | Path) -> Cache:
-    """Open a cache store for reading; validates its attributes and version."""
-    return Cache(Path(path))
+    """Open a cache store for reading; validates its attributes and version.
+
+    ``path`` is a ``.zarr`` folder or a URL (``s3://bucket/priors/dtu/scan24.zarr``,
+    through zarr's fsspec store; the ``s3`` extra).
+    """
+    return Cache(path)
 
 
 class Cache:
     """A scene's cache: cameras and prior groups."""
 
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        if not (self.path / "zarr.json").is_file():
+    def __init__(self, path: str | Path):
+        self.path = path if remote.is_remote(path) else Path(path)
+        if not remote.exists(remote.join(self.path, "zarr.json")):
             raise InputError(
                 f"{self.path}: no cache there; run `priorbake run` first or check the path"
             )
@@ -108,7 +113,7 @@ class Prior:
         self.name = name
         self.group = cache.group["priors"][name]
         self.attrs = dict(self.group.attrs["priorbake_prior"])
-        validate_prior_attrs(self.attrs, cache.path / "priors" / name, cache.version[0])
+        validate_prior_attrs(self.attrs, remote.join(cache.path, "priors", name), cache.version[0])
         self.arrays = set(self.attrs["arrays"])
         self._readers: dict[str, ChunkReader] = {}
 

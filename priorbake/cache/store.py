@@ -91,6 +91,7 @@ class _DirectChunks:
         codecs = list(getattr(meta, "codecs", ()))
         store = array.store_path.store
         chunks = tuple(meta.chunk_grid.chunk_shape)
+        self.dtype = np.dtype(str(array.dtype))
         self.supported = (
             isinstance(store, LocalStore)
             and len(codecs) == 2
@@ -105,7 +106,6 @@ class _DirectChunks:
             self.root = Path(store.root) / array.store_path.path
             self.encoding = meta.chunk_key_encoding
             self.chunk_shape = tuple(array.shape)[1:]
-            self.dtype = np.dtype(str(array.dtype))
             self.fill = meta.fill_value
             self.codec = Blosc(
                 cname=blosc_codec.cname.value,

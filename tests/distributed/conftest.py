@@ -81,7 +81,7 @@ def array_paths(group: zarr.Group, prefix: str = "") -> dict[str, zarr.Array]:
 
 def assert_stores_equal(actual, expected) -> None:
     """Every array of ``expected`` is in ``actual`` with the same dtype, shape and values."""
-    a = zarr.open_group(actual if not isinstance(actual, Path) else str(actual), mode="r")
+    a = zarr.open_group(str(actual) if isinstance(actual, Path) else actual, mode="r")
     e = zarr.open_group(str(expected), mode="r")
     arrays_a, arrays_e = array_paths(a), array_paths(e)
     assert sorted(arrays_a) == sorted(arrays_e)

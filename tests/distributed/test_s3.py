@@ -1,0 +1,80 @@
+"""A bake into object storage (moto's S3 server on 127.0.0.1) reads back equal to the local bake."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from priorbake.cache.reader import open_cache
+from priorbake.cli import main
+from tests.distributed.conftest import SCENES, assert_stores_equal
+
+pytest.importorskip("s3fs", reason="s3fs is not installed (the 's3' extra)")
+moto_server = pytest.importorskip(
+    "moto.server", reason="moto[server] is not installed (the 'test-s3' extra)"
+)
+
+
+@pytest.fixture
+def s3_bucket(monkeypatch, request):
+    """A moto S3 server on 127.0.0.1 (a free port) with an empty bucket; stopped after."""
+    import s3fs
+
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    for key, value in {
+        "AWS_ENDPOINT_URL": f"http://{host}:{port}",
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+    }.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.delenv("AWS_ENDPOINT_URL_S3", raising=False)
+    s3fs.S3FileSystem.clear_instance_cache()
+    fs = s3fs.S3FileSystem(endpoint_url=f"http://{host}:{port}")
+    # moto keeps its buckets per process, across servers: one bucket per test.
+    bucket = "priors-" + "".join(c for c in request.node.name.lower() if c.isalnum())[-40:]
+    fs.mkdir(bucket)
+    yield f"s3://{bucket}/priors"
+    s3fs.S3FileSystem.clear_instance_cache()
+    server.stop()
+
+
+@pytest.mark.parametrize("model", ["vggt"])
+def test_bake_into_s3_reads_back_like_the_local_bake(dataset, serial_stores, s3_bucket, model):
+    from priorbake.cache.remote import zarr_store
+
+    args = [
+        "run",
+        "--model",
+        model,
+        "--scene",
+        SCENES[0],
+        "--data-root",
+        str(dataset["data"]),
+        "--cache-dir",
+        s3_bucket,
+        "--weights",
+        str(dataset["weights"][model]),
+    ]
+    if model == "vggt":
+        args += ["--max-frames", "3", "--context", "1"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    url = f"{s3_bucket}/{SCENES[0]}.zarr"
+    assert_stores_equal(zarr_store(url, read_only=True), serial_stores[(model, SCENES[0])])
+    remote, local = (
+        open_cache(url).prior(model),
+        open_cache(serial_stores[(model, SCENES[0])]).prior(model),
+    )
+    assert remote.attrs["status"] == "complete"
+    for i in range(len(local)):
+        for name in ("depth", "confidence", "normal"):
+            a, b = getattr(remote[i], name), getattr(local[i], name)
+            assert (a is None) == (b is None)
+            if a is not None:
+                np.testing.assert_array_equal(a, b)
+    status = CliRunner().invoke(main, ["status", url, "--prior", model])
+    assert status.exit_code == 0 and "6/6 views done, complete" in status.output
