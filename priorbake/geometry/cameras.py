@@ -17,6 +17,9 @@ __all__ = [
     "backproject",
     "camera_centers",
     "look_at",
+    "neighbour_baseline",
+    "neighbour_scores",
+    "optical_axes",
     "pixel_rays",
     "project",
     "relative_pose",
@@ -83,7 +86,47 @@ def relative_pose(
     return R, dst[:, 3] - R @ src[:, 3]
 
 
-def view_neighbours(cam_from_world: np.ndarray, k: int) -> np.ndarray:
+def neighbour_baseline(centres: np.ndarray) -> float:
+    """The median distance from a camera centre to its nearest other centre (1.0 if degenerate).
+
+    Args:
+        centres: (V, 3) float64 camera centres.
+    """
+    from scipy.spatial import cKDTree
+
+    if centres.shape[0] < 2:
+        return 1.0
+    _, idx = cKDTree(centres).query(centres, k=2)
+    # The nearest other centre; with duplicate centres the query may list self second.
+    other = np.where(idx[:, 0] == np.arange(len(centres)), idx[:, 1], idx[:, 0])
+    baseline = float(np.median(np.linalg.norm(centres - centres[other], axis=-1)))
+    return baseline if np.isfinite(baseline) and baseline > 0 else 1.0
+
+
+def neighbour_scores(
+    centres: np.ndarray, axes: np.ndarray, baseline: float, rows: np.ndarray, cols: np.ndarray
+) -> np.ndarray:
+    """The neighbour distance of :func:`view_neighbours` between views ``rows`` and ``cols``.
+
+    Args:
+        centres: (V, 3) camera centres. axes: (V, 3) unit optical axes.
+        baseline: :func:`neighbour_baseline` of the centres.
+        rows: (R,) or (R, 1) view indices. cols: (C,) or (R, C) view indices.
+    Returns:
+        (R, C) or broadcast float64: centre distance / baseline + 2 (1 - cos angle).
+    """
+    dist = np.linalg.norm(centres[rows] - centres[cols], axis=-1)
+    cos = np.einsum("...i,...i->...", axes[rows], axes[cols])
+    return dist / baseline + 2.0 * (1.0 - np.clip(cos, -1.0, 1.0))
+
+
+def optical_axes(cam_from_world: np.ndarray) -> np.ndarray:
+    """(V, 3) unit optical axes (R's third row) of (V, 3, 4) cameras."""
+    axes = np.asarray(cam_from_world, dtype=np.float64)[:, 2, :3]
+    return axes / np.linalg.norm(axes, axis=1, keepdims=True)
+
+
+def view_neighbours(cam_from_world: np.ndarray, k: int, *, chunk: int = 4096) -> np.ndarray:
     """The ``k`` nearest views of every view, by camera centre and viewing direction.
 
     The distance adds the centre distance (in units of the median nearest-
@@ -91,29 +134,47 @@ def view_neighbours(cam_from_world: np.ndarray, k: int) -> np.ndarray:
     (1 - cos, doubled), so that cameras side by side but looking away from each
     other are not neighbours. Ties break by index, so the result is deterministic.
 
+    A k-d tree of the centres gives each view its nearest centres; since the
+    angle term is >= 0, a candidate list is complete once its k-th best
+    distance is below the centre distance of the farthest candidate (else
+    the list is doubled). Memory is O(V k), not V x V.
+
     Args:
         cam_from_world: (V, 3, 4) float.
         k: neighbours per view, clipped to V - 1.
+        chunk: views per batch of queries (bounds the working memory).
     Returns:
         (V, min(k, V - 1)) int64 view indices, nearest first.
     """
+    from scipy.spatial import cKDTree
+
     centres = camera_centers(cam_from_world)
     n_views = centres.shape[0]
     k = int(min(max(k, 0), n_views - 1))
     if k == 0:
         return np.zeros((n_views, 0), dtype=np.int64)
-    dist = np.linalg.norm(centres[:, None, :] - centres[None, :, :], axis=-1)
-    np.fill_diagonal(dist, np.inf)
-    baseline = float(np.median(dist.min(axis=1)))
-    if not np.isfinite(baseline) or baseline <= 0:
-        baseline = 1.0
-    axes = np.asarray(cam_from_world, dtype=np.float64)[:, 2, :3]  # optical axis = R's third row
-    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
-    angle_cost = 2.0 * (1.0 - np.clip(axes @ axes.T, -1.0, 1.0))
-    score = dist / baseline + angle_cost
-    np.fill_diagonal(score, np.inf)
-    order = np.lexsort((np.broadcast_to(np.arange(n_views), score.shape), score), axis=1)
-    return order[:, :k].astype(np.int64)
+    baseline = neighbour_baseline(centres)
+    axes = optical_axes(cam_from_world)
+    tree = cKDTree(centres)
+    out = np.empty((n_views, k), dtype=np.int64)
+    for lo in range(0, n_views, chunk):
+        rows = np.arange(lo, min(lo + chunk, n_views))
+        m = min(n_views, max(2 * k + 1, k + 16))
+        while rows.size:
+            _, idx = tree.query(centres[rows], k=m)
+            idx = idx.reshape(len(rows), m)
+            score = neighbour_scores(centres, axes, baseline, rows[:, None], idx)
+            score[idx == rows[:, None]] = np.inf
+            order = np.lexsort((idx, score), axis=1)
+            best = np.take_along_axis(idx, order[:, :k], axis=1)
+            kth = np.take_along_axis(score, order[:, k - 1 : k], axis=1)[:, 0]
+            # No view outside the m nearest centres can score below their farthest distance.
+            bound = np.linalg.norm(centres[rows] - centres[idx[:, -1]], axis=-1) / baseline
+            exact = (kth < bound) | (m == n_views)
+            out[rows[exact]] = best[exact]
+            rows = rows[~exact]
+            m = min(n_views, 2 * m)
+    return out
 
 
 def separable_rays(K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray] | None:

@@ -157,3 +157,68 @@ def test_describe_plan_lists_every_pass():
         assert f"writes {len(b.write)}: " + ", ".join(names[i] for i in b.write) in line
         ctx = [names[i] for i in b.run if i not in b.write]
         assert line.endswith(f"; context {len(ctx)}: " + ", ".join(ctx))
+
+
+# -- the spatial index against the former V x V computation ------------------------
+
+
+def _brute_neighbours(cams: np.ndarray, k: int) -> np.ndarray:
+    """The V x V reference: every pair's score, fully sorted (ties by index)."""
+    from priorbake.geometry.cameras import camera_centers
+
+    centres = camera_centers(cams)
+    n = len(centres)
+    dist = np.linalg.norm(centres[:, None, :] - centres[None, :, :], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    baseline = float(np.median(dist.min(axis=1)))
+    baseline = baseline if np.isfinite(baseline) and baseline > 0 else 1.0
+    axes = cams[:, 2, :3] / np.linalg.norm(cams[:, 2, :3], axis=1, keepdims=True)
+    cos = np.einsum("ai,bi->ab", axes, axes)
+    score = dist / baseline + 2.0 * (1.0 - np.clip(cos, -1.0, 1.0))
+    np.fill_diagonal(score, np.inf)
+    order = np.lexsort((np.broadcast_to(np.arange(n), score.shape), score), axis=1)
+    return order[:, : min(k, n - 1)]
+
+
+@pytest.mark.parametrize("layout", ["cloud", "clusters", "duplicates", "facing_away"])
+def test_view_neighbours_equal_the_full_pairwise_order(layout):
+    from priorbake.geometry.cameras import look_at, view_neighbours
+
+    rng = np.random.default_rng(7)
+    n = 300
+    if layout == "cloud":
+        centres = rng.normal(size=(n, 3)) * 3
+    elif layout == "clusters":
+        centres = (
+            rng.normal(size=(6, 3))[rng.integers(0, 6, n)] * 10 + rng.normal(size=(n, 3)) * 0.1
+        )
+    elif layout == "duplicates":
+        centres = np.repeat(rng.normal(size=(n // 5, 3)) * 3, 5, axis=0)
+    else:  # cameras side by side, every other one turned round: the angle term decides
+        centres = np.stack([np.arange(n) * 0.01, np.zeros(n), np.full(n, 2.0)], axis=1)
+    targets = centres + rng.normal(size=(n, 3))
+    if layout == "facing_away":
+        targets = centres + np.where(np.arange(n)[:, None] % 2, 1.0, -1.0) * np.array([0, 1.0, 0])
+    cams = np.stack([look_at(c, t) for c, t in zip(centres, targets, strict=True)])
+    for k in (1, 8, 40):
+        np.testing.assert_array_equal(
+            view_neighbours(cams, k, chunk=64), _brute_neighbours(cams, k)
+        )
+
+
+def test_planning_memory_does_not_grow_with_the_square_of_the_views():
+    import tracemalloc
+
+    from priorbake.geometry.cameras import look_at
+
+    n = 3000
+    angle = np.linspace(0, 8 * np.pi, n)
+    centres = np.stack([np.cos(angle) * (1 + angle), np.sin(angle) * (1 + angle), angle * 0.1], 1)
+    cams = np.stack([look_at(c, (0.0, 0.0, 0.0)) for c in centres])
+    tracemalloc.start()
+    batches = plan_windows(cams, 32, 4)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert sorted(i for b in batches for i in b.write) == list(range(n))
+    # The former V x V planning held four (V, V) 8-byte matrices (over 280 MB here).
+    assert peak < 30 * 2**20, f"planning {n} views traced {peak / 2**20:.0f} MB"

@@ -26,7 +26,13 @@ from __future__ import annotations
 import numpy as np
 
 from priorbake.errors import InputError, ShapeError
-from priorbake.geometry.cameras import camera_centers, view_neighbours
+from priorbake.geometry.cameras import (
+    camera_centers,
+    neighbour_baseline,
+    neighbour_scores,
+    optical_axes,
+    view_neighbours,
+)
 from priorbake.models.base import Batch
 
 __all__ = ["describe_plan", "plan_windows"]
@@ -94,10 +100,8 @@ def plan_windows(
     per_window = int(max_frames) - context
     cams_c = cams[canon]
     centres = camera_centers(cams_c)
-    # rank[a, b]: position of b in a's neighbour list (0 for a itself).
-    order = view_neighbours(cams_c, n_views - 1)
-    rank = np.zeros((n_views, n_views), dtype=np.int64)
-    rank[np.arange(n_views)[:, None], order] = np.arange(1, n_views)[None, :]
+    axes = optical_axes(cams_c)
+    baseline = neighbour_baseline(centres)
 
     unassigned = np.ones(n_views, dtype=bool)
     groups: list[np.ndarray] = []
@@ -105,24 +109,48 @@ def plan_windows(
         remaining = np.flatnonzero(unassigned)
         spread = np.linalg.norm(centres[remaining] - centres[remaining].mean(axis=0), axis=1)
         seed = int(remaining[int(np.argmax(spread))])  # argmax: first of ties, canonical order
-        near = order[seed][unassigned[order[seed]]][: size - 1]
+        others = remaining[remaining != seed]
+        near = _nearest(others, neighbour_scores(centres, axes, baseline, seed, others), size - 1)
         members = np.concatenate([[seed], near]).astype(np.int64)
         unassigned[members] = False
         groups.append(members)
 
+    # Context: the views outside a window that rank nearest to any of its
+    # members. Each member's first (size - 1 + context) neighbours hold at
+    # least `context` views outside the window, so those lists are enough.
+    lists = None
+    if context:
+        lists = view_neighbours(cams_c, max(len(g) for g in groups) - 1 + context)
     batches = []
     for members in groups:
         extra = np.zeros(0, dtype=np.int64)
-        if context:
-            outside = np.setdiff1d(np.arange(n_views), members)
-            closeness = rank[members][:, outside].min(axis=0)
-            extra = outside[np.lexsort((outside, closeness))][:context]
+        if lists is not None:
+            candidates = lists[members].ravel()
+            ranks = np.broadcast_to(np.arange(1, lists.shape[1] + 1), lists[members].shape).ravel()
+            outside = ~np.isin(candidates, members)
+            candidates, ranks = candidates[outside], ranks[outside]
+            by_view = np.lexsort((ranks, candidates))  # each view's best rank first
+            candidates, ranks = candidates[by_view], ranks[by_view]
+            first = np.r_[True, candidates[1:] != candidates[:-1]]
+            candidates, ranks = candidates[first], ranks[first]
+            extra = candidates[np.lexsort((candidates, ranks))][:context]
         write = np.sort(members)
         run = np.sort(np.concatenate([members, extra]))
         batches.append(
             Batch(run=[int(canon[k]) for k in run], write=[int(canon[k]) for k in write])
         )
     return batches
+
+
+def _nearest(views: np.ndarray, score: np.ndarray, count: int) -> np.ndarray:
+    """The ``count`` views of lowest score, ties by index, lowest first (O(n), not a full sort)."""
+    if count <= 0:
+        return views[:0]
+    if count < len(views):
+        cut = np.partition(score, count - 1)[count - 1]
+        keep = score <= cut
+        views, score = views[keep], score[keep]
+    return views[np.lexsort((views, score))][:count]
 
 
 def describe_plan(batches: list[Batch], names: list[str]) -> list[str]:
