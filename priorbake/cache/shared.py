@@ -3,14 +3,14 @@
 The rules that make it safe:
 
 * The store, its cameras and the prior group are created once, by whichever
-  unit gets there first, under a creation lock (``fcntl.flock`` on a file in
-  the store); creation is idempotent, so the others find them made and only
+  unit gets there first, under the store's writer lock (the kernel lock of
+  :mod:`priorbake.cache.lock`, held only for that moment); creation is idempotent, so the others find them made and only
   check that they are the same scene and the same provenance.
 * A unit writes only its own views' chunks (and ``done`` last, per view) and
   one record of its own, ``priors/<prior>/units/<unit>.json``, whole; it never
   writes shared metadata (no attribute of the store or the group).
-* Each unit runs under its own lock (``fcntl.flock`` on
-  ``priors/<prior>/units/<unit>.lock``, not blocking), so two runs of the same
+* Each unit runs under its own kernel lock
+  (``priors/<prior>/units/<unit>.lock``, not blocking), so two runs of the same
   unit exclude each other and different units do not.
 * :func:`finish_prior`, run once after the last unit (or by
   ``priorbake status --finish``), derives the group's summary attributes
@@ -23,33 +23,27 @@ on the driver.
 
 from __future__ import annotations
 
-import fcntl
 import json
-import os
+import time
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 
-from priorbake import __version__
 from priorbake.cache import remote
-from priorbake.cache.layout import (
-    ARRAY_DTYPES,
-    FORMAT,
-    VERSION,
-    check_version,
-    validate_prior_attrs,
-    validate_root_attrs,
-)
+from priorbake.cache.layout import ARRAY_DTYPES
+from priorbake.cache.lock import StoreLock
 from priorbake.cache.store import compressors, consolidate, open_group, read_flags
-from priorbake.cache.writer import PROVENANCE_KEYS, PriorWriter
+from priorbake.cache.versions import read_element, stamp
+from priorbake.cache.writer import PROVENANCE_KEYS, PriorWriter, write_attrs
 from priorbake.errors import CacheLockedError, InputError
 from priorbake.scene.types import Scene
 
 __all__ = ["SharedStore", "finish_prior", "read_unit_records"]
 
-_CREATE_LOCK = "priorbake.create.lock"
+#: How long a unit waits for the store's lock while another process creates or finishes it.
+LOCK_WAIT_S = 120.0
 
 
 def _now() -> str:
@@ -61,31 +55,29 @@ def _safe(key: str) -> str:
 
 
 @contextmanager
-def _flock(path: Path, *, blocking: bool, what: str):
-    """An exclusive ``fcntl.flock`` on ``path``, released when the process dies."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
-        except BlockingIOError:
-            raise CacheLockedError(
-                f"{what} is being baked by another running priorbake ({path}); wait for it to finish"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.write(fd, json.dumps({"pid": os.getpid()}).encode())
-        yield
-    finally:
-        os.close(fd)
-
-
-@contextmanager
 def _creation_lock(location):
+    """The store's writer lock (:class:`StoreLock`), waited for: creating and finishing are short.
+
+    The serial bake holds the same lock for its whole run, so a bake over
+    units and a serial bake of one store exclude each other.
+    """
     if remote.is_remote(location):
         yield
         return
-    with _flock(Path(location) / _CREATE_LOCK, blocking=True, what=str(location)):
+    lock = StoreLock(Path(location))
+    deadline = time.monotonic() + LOCK_WAIT_S
+    while True:
+        try:
+            lock.acquire()
+            break
+        except CacheLockedError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+    try:
         yield
+    finally:
+        lock.release()
 
 
 def _made(priors, name: str) -> bool:
@@ -144,9 +136,7 @@ class SharedStore:
                 if not self._exists():
                     self._create()
         group = open_group(self.location, "r+", consolidated=False)
-        attrs = dict(group.attrs.get("priorbake", {}))
-        check_version(attrs, self.location)
-        validate_root_attrs(attrs, self.location)
+        attrs = read_element("root", dict(group.attrs.get("priorbake", {})), self.location).attrs
         self.info = _StoreInfo(self.location, group)
         self._check_same_scene(attrs)
         return self
@@ -159,15 +149,8 @@ class SharedStore:
             Path(self.location).mkdir(parents=True, exist_ok=True)
         group = open_group(self.location, "a")
         now = _now()
-        root = {
-            "format": FORMAT,
-            "version": VERSION,
-            "scene": self._scene_attrs(),
-            "writer": {"name": "priorbake", "version": __version__},
-            "created": now,
-            "updated": now,
-        }
-        validate_root_attrs(root, self.location)
+        root = {"scene": self._scene_attrs(), "created": now, "updated": now}
+        read_element("root", stamp("root", root), self.location)  # validated before writing
         cams = group.require_group("cameras")
         cams.attrs["names"] = [v.name for v in scene.views]
         sizes = np.array([v.size for v in scene.views], dtype=np.int32)
@@ -181,7 +164,7 @@ class SharedStore:
         group.require_group("priors")
         # The root attributes last: a store is there (zarr.json with the stamp)
         # only once its cameras are.
-        group.attrs["priorbake"] = root
+        write_attrs("root", group, root, self.location)
 
     def _check_same_scene(self, attrs: dict) -> None:
         stored = attrs["scene"]
@@ -243,7 +226,8 @@ class SharedStore:
             "created": now,
             "updated": now,
         }
-        validate_prior_attrs(full, remote.join(self.location, "priors", name))
+        where = remote.join(self.location, "priors", name)
+        read_element("prior", stamp("prior", full), where)  # validated before anything is made
         group = priors.require_group(name)
         for array in arrays:
             dtype = ARRAY_DTYPES[array]
@@ -264,7 +248,7 @@ class SharedStore:
                 compressors=compressors(dtype),
                 overwrite=True,  # what a creator that died part way left
             )
-        group.attrs["priorbake_prior"] = full
+        write_attrs("prior", group, full, where)
 
     @contextmanager
     def unit_lock(self, prior: str, unit: str):
@@ -272,9 +256,24 @@ class SharedStore:
         if remote.is_remote(self.location):
             yield
             return
-        path = Path(self.location) / "priors" / prior / "units" / f"{_safe(unit)}.lock"
-        with _flock(path, blocking=False, what=f"unit {unit}"):
+        folder = Path(self.location) / "priors" / prior / "units"
+        lock = StoreLock(folder, f"{_safe(unit)}.lock")
+        try:
+            lock.acquire()
+        except CacheLockedError:
+            try:
+                holder = json.loads(lock.path.read_text())
+                who = f"pid {holder['pid']} on {holder['host']}"
+            except (OSError, ValueError, KeyError, TypeError):
+                who = "pid unknown"
+            raise CacheLockedError(
+                f"unit {unit} is being baked by another running priorbake ({who}; {lock.path}); "
+                f"wait for it to finish"
+            ) from None
+        try:
             yield
+        finally:
+            lock.release()
 
     def has_record(self, prior: str, unit: str) -> bool:
         where = remote.join(self.location, "priors", prior, "units", f"{_safe(unit)}.json")
@@ -347,11 +346,10 @@ def finish_prior(location: str | Path, prior: str) -> dict:
                 "updated": _now(),
             }
         )
-        validate_prior_attrs(attrs, remote.join(location, "priors", prior))
-        pgroup.attrs["priorbake_prior"] = attrs
+        write_attrs("prior", pgroup, attrs, remote.join(location, "priors", prior))
         root = dict(group.attrs["priorbake"])
         root["updated"] = attrs["updated"]
-        group.attrs["priorbake"] = root
+        write_attrs("root", group, root, location)
         consolidate(location)
     return {
         "status": status,

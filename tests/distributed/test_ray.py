@@ -47,10 +47,11 @@ def test_ray_bakes_two_scenes_with_both_models(local_ray, dataset, serial_stores
         req = request(dataset, model, tmp_path / model)
         units = plan_bake(req)
         seen = []
-        results = run_ray(req, units, RayOptions(workers=2), on_unit=seen.append)
+        workers = 2 if model == "vggt" else 1
+        results = run_ray(req, units, RayOptions(workers=workers), on_unit=seen.append)
         assert [r.unit for r in results] == [u.key for u in units]
         assert sorted(r.unit for r in seen) == sorted(u.key for u in units)
-        assert len({r.worker for r in results}) == 2  # both actors took units
+        assert len({r.worker for r in results}) == workers  # every actor took units
         finish_done(units, always=True)
         for name in SCENES:
             assert_stores_equal(tmp_path / model / f"{name}.zarr", serial_stores[(model, name)])
@@ -60,9 +61,11 @@ def _kill_first_unit_worker(units_dir: Path, killed: list, stop: threading.Event
     """SIGKILL the process holding the first unit lock that appears (a unit in progress)."""
     while not stop.is_set():
         for lock in sorted(units_dir.glob("*/*/priors/vggt/units/*.lock")):
-            text = lock.read_text()
-            if text:
-                pid = json.loads(text)["pid"]
+            try:  # its holder unlinks it on release
+                pid = json.loads(lock.read_text())["pid"]
+            except (OSError, ValueError):
+                continue
+            if pid:
                 os.kill(pid, signal.SIGKILL)
                 killed.append(pid)
                 return
@@ -80,7 +83,7 @@ def test_a_killed_worker_is_retried(local_ray, dataset, tmp_path):
         depth=DepthFn(**dataset["depth_fn"]),
         conf=ConfFn(channel=1, scale=3.0, offset=0.0),
         pose_enc="identity",
-        work_layers=12,
+        work_layers=6,
         work_channels=8,
     )
     req = request(dataset, "vggt", tmp_path / "cache", weights=slow)

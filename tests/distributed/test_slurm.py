@@ -43,9 +43,9 @@ def test_three_shards_give_the_serial_stores(dataset, serial_stores, tmp_path, l
         "shard 2/3",
         "shard 3/3",
     ]
-    assert (
-        sum("finished" in line for line in lines) == 2
-    )  # both stores, by whichever task ended last
+    finished = {line.split()[1] for line in lines if line.strip().startswith("finished")}
+    # Each store is finished by a task that saw all its views done (maybe more than one).
+    assert finished == {str(tmp_path / "cache" / f"{name}.zarr") for name in SCENES}
     for name in SCENES:
         assert_stores_equal(tmp_path / "cache" / f"{name}.zarr", serial_stores[("vggt", name)])
 
@@ -83,7 +83,14 @@ def test_a_preempted_shard_is_requeued_and_resumes(dataset, tmp_path, local_exec
         time.sleep(0.01)
     # What SLURM sends the task before preempting it or at its time limit (USR2
     # here), to the process running the units (its pid is in the unit locks).
-    pid = json.loads(next(iter(records.glob("*.lock"))).read_text())["pid"]
+    pid = None
+    while pid is None and time.monotonic() < deadline:  # between units no lock is held
+        for lock in records.glob("*.lock"):
+            try:
+                pid = json.loads(lock.read_text())["pid"]
+            except (OSError, ValueError):
+                continue
+        time.sleep(0.005)
     os.kill(pid, submitit.local.local.LocalJobEnvironment._usr_sig())
     report = job.result()
     assert report["skipped"] >= 1 and report["written"] >= 1
