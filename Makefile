@@ -5,6 +5,8 @@ BIN := $(VENV)/bin
 # The torch extra's tests need a CPU build; on this project's machines torch==2.13.0 is one.
 TORCH_SPEC ?= torch==2.13.0
 WITH_TORCH ?= 1
+# Scaling out's extras (Ray, submitit, s3fs + moto) add about 75 s and 400 MB to an install.
+EXTRAS ?= dev,ray,slurm,test-s3
 PRIORBAKE ?= $(BIN)/priorbake
 CACHE_DIR ?= cache
 DATA_ROOT ?= data
@@ -23,7 +25,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	if [ "$(WITH_TORCH)" = "1" ]; then $(BIN)/pip install --quiet "$(TORCH_SPEC)"; fi
-	$(BIN)/pip install --quiet -e ".[dev$(if $(filter 1,$(WITH_TORCH)),$(comma)torch)]"
+	$(BIN)/pip install --quiet -e ".[$(EXTRAS)$(if $(filter 1,$(WITH_TORCH)),$(comma)torch)]"
 	touch $@
 
 comma := ,

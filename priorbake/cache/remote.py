@@ -20,6 +20,7 @@ __all__ = [
     "is_remote",
     "join",
     "list_names",
+    "list_stores",
     "read_text",
     "store_location",
     "write_text",
@@ -130,3 +131,13 @@ def exists(location: str | Path) -> bool:
         fs, path = _filesystem(str(location))
         return bool(fs.exists(path))
     return Path(location).exists()
+
+
+def list_stores(cache_dir: str | Path) -> list[str | Path]:
+    """Every ``<dataset>/<scene>.zarr`` store under a cache folder or URL, sorted."""
+    if is_remote(cache_dir):
+        fs, path = _filesystem(str(cache_dir))
+        scheme = str(cache_dir).split("://", 1)[0]
+        found = fs.glob(f"{path.rstrip('/')}/*/*.zarr")
+        return sorted(f"{scheme}://{p}" for p in found)
+    return sorted(p for p in Path(cache_dir).glob("*/*.zarr") if (p / "zarr.json").is_file())

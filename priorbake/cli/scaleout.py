@@ -12,7 +12,14 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from priorbake.cli.common import RateColumn, console, out
 
-__all__ = ["print_units", "run_units", "scaleout_options", "scene_options", "wants_units"]
+__all__ = [
+    "print_store_table",
+    "print_units",
+    "run_units",
+    "scaleout_options",
+    "scene_options",
+    "wants_units",
+]
 
 EXECUTORS = ["local", "ray", "slurm"]
 
@@ -219,3 +226,37 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
             f"and rerun to retry them",
             list(failed),
         )
+
+
+def print_store_table(cache_dir: str, prior: str | None, *, finish: bool = False) -> int:
+    """A table of every store under ``cache_dir`` (and its priors); 0 when all are complete."""
+    from rich.table import Table
+
+    from priorbake.cache.reader import open_cache
+    from priorbake.cache.remote import list_stores
+    from priorbake.cache.shared import finish_prior
+
+    stores = list_stores(cache_dir)
+    table = Table(title=f"{len(stores)} stores under {cache_dir}", box=None)
+    for column in ("store", "prior", "done", "status"):
+        table.add_column(column)
+    complete = bool(stores)
+    for location in stores:
+        cache = open_cache(location)
+        names = [prior] if prior else cache.priors
+        for name in names or ["-"]:
+            if name == "-" or name not in cache.priors:
+                table.add_row(escape(str(location)), name, "-", "absent")
+                complete = False
+                continue
+            if finish:
+                finish_prior(location, name)
+                cache = open_cache(location)
+            group = cache.prior(name)
+            done = int(group.done.sum())
+            complete &= done == len(group)
+            table.add_row(
+                escape(str(location)), name, f"{done}/{len(group)}", group.attrs["status"]
+            )
+    out.print(table)
+    return 0 if complete else 1

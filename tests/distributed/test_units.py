@@ -260,3 +260,16 @@ def test_ray_not_installed_is_one_line(dataset, tmp_path, monkeypatch):
     assert result.output.splitlines()[-1] == (
         "Error: --executor ray needs Ray, which is not installed: pip install 'priorbake[ray]'"
     )
+
+
+def test_status_table_over_every_store(dataset, tmp_path):
+    req = request(dataset, "depth-anything-v2", tmp_path, unit_views=2)
+    units = plan_bake(req)
+    run_local(req, units[:4])  # scan1 whole, scan2 a third
+    result = CliRunner().invoke(main, ["status", "--cache-dir", str(tmp_path), "--finish"])
+    assert result.exit_code == 1, result.output
+    rows = [line.split() for line in result.output.splitlines()[2:]]
+    assert rows == [
+        [str(tmp_path / "dtu" / "scan1.zarr"), "depth-anything-v2", "6/6", "complete"],
+        [str(tmp_path / "dtu" / "scan2.zarr"), "depth-anything-v2", "2/6", "partial"],
+    ]
