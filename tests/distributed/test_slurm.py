@@ -103,3 +103,32 @@ def test_a_preempted_shard_is_requeued_and_resumes(dataset, tmp_path, local_exec
         serial,
     )
     assert_stores_equal(tmp_path / "cache" / "dtu" / "scan1.zarr", serial)
+
+
+def test_no_slurm_here_is_one_line(dataset, tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from priorbake.cli import main
+
+    monkeypatch.setenv("PATH", str(tmp_path))  # no sbatch on it
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            "--model",
+            "depth-anything-v2",
+            "--scene",
+            "dtu/scan1",
+            "--data-root",
+            str(dataset["data"]),
+            "--cache-dir",
+            str(tmp_path),
+            "--executor",
+            "slurm",
+        ],
+    )
+    assert result.exit_code == 2
+    assert result.output.splitlines()[-1] == (
+        "Error: --executor slurm: no SLURM here (sbatch is not on PATH); submit from a login "
+        "node, or run `priorbake run --shard K/N` in your own job script"
+    )

@@ -273,3 +273,38 @@ def test_status_table_over_every_store(dataset, tmp_path):
         [str(tmp_path / "dtu" / "scan1.zarr"), "depth-anything-v2", "6/6", "complete"],
         [str(tmp_path / "dtu" / "scan2.zarr"), "depth-anything-v2", "2/6", "partial"],
     ]
+
+
+def test_dry_run_over_units_writes_nothing(dataset, tmp_path):
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            "--model",
+            "vggt",
+            "--scene",
+            "dtu/*",
+            "--data-root",
+            str(dataset["data"]),
+            "--cache-dir",
+            str(tmp_path),
+            "--max-frames",
+            "3",
+            "--context",
+            "1",
+            "--shard",
+            "2/2",
+            "--dry-run",
+            "--weights",
+            str(dataset["weights"]["vggt"]),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert lines[0] == "3 units over 2 stores, 6 views to write"
+    assert [line.split(":")[0].strip() for line in lines[1:]] == [
+        "dtu/scan1",
+        "dtu/scan2",
+        "dtu/scan2",
+    ]
+    assert not list(tmp_path.iterdir())
