@@ -140,20 +140,20 @@ def run(
         }
         _check_options(model_name, spec, options)
         if wants_units(scenes, cache_dir, scaleout["shard"], scaleout["executor"]):
-            request = BakeRequest(
+            request = BakeRequest.from_options(
                 model_name,
-                tuple(scenes),
-                cache_dir,
-                data_root,
-                weights,
-                spec,
-                device,
-                scale,
-                split,
-                prior_name,
-                undistort,
-                False,
-                {k: v for k, v in options.items() if v is not None},
+                scenes,
+                None,
+                cache_dir=cache_dir,
+                data_root=data_root,
+                weights=weights,
+                spec=spec,
+                device=device,
+                scale=scale,
+                split=split,
+                prior=prior_name,
+                undistort=undistort,
+                options=options,
             )
             bad = {"--force": force, "--confidence consistency": confidence_mode != "model"}
             return run_units(request, bad, scaleout, dry_run=dry_run)

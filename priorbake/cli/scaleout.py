@@ -10,7 +10,7 @@ import click
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from priorbake.cli.common import RateColumn, console, out
+from priorbake.cli.common import Interrupted, RateColumn, console, out
 
 __all__ = [
     "print_store_table",
@@ -185,24 +185,13 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
             progress.advance(task, result.written + result.skipped)
             results.append(result)
 
-        if executor == "ray":
-            from priorbake.distributed.ray_executor import RayOptions, run_ray
-
-            run_ray(
-                request,
-                mine,
-                RayOptions(
-                    address=opts["ray_address"],
-                    workers=opts["workers"],
-                    gpus_per_worker=opts["gpus_per_worker"],
-                    cpus_per_worker=opts["cpus_per_worker"],
-                ),
-                on_unit=on_unit,
-            )
-        else:
-            from priorbake.distributed.local import run_local
-
-            run_local(request, mine, on_unit=on_unit)
+        try:
+            _execute(request, mine, opts, on_unit)
+        except KeyboardInterrupt:
+            progress.stop()
+            raise Interrupted(
+                "interrupted; the units written so far are kept: rerun the same command to resume"
+            ) from None
     from priorbake.distributed.local import finish_done
 
     finished = finish_done(mine, always=shard is None)
@@ -260,3 +249,25 @@ def print_store_table(cache_dir: str, prior: str | None, *, finish: bool = False
             )
     out.print(table)
     return 0 if complete else 1
+
+
+def _execute(request, units, opts: dict, on_unit) -> None:
+    """Run the units on the local or the Ray executor (SLURM submits instead)."""
+    if opts["executor"] == "ray":
+        from priorbake.distributed.ray_executor import RayOptions, run_ray
+
+        run_ray(
+            request,
+            units,
+            RayOptions(
+                address=opts["ray_address"],
+                workers=opts["workers"],
+                gpus_per_worker=opts["gpus_per_worker"],
+                cpus_per_worker=opts["cpus_per_worker"],
+            ),
+            on_unit=on_unit,
+        )
+    else:
+        from priorbake.distributed.local import run_local
+
+        run_local(request, units, on_unit=on_unit)
