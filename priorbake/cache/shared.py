@@ -44,6 +44,8 @@ __all__ = ["SharedStore", "finish_prior", "read_unit_records"]
 
 #: How long a unit waits for the store's lock while another process creates or finishes it.
 LOCK_WAIT_S = 120.0
+#: How long a unit of a remote store waits for the scene's first unit to create it.
+REMOTE_WAIT_S = 3600.0
 
 
 def _now() -> str:
@@ -101,13 +103,30 @@ class SharedStore:
         location: the ``.zarr`` folder or URL.
         scene: the scene, with views at the stored resolution (already scaled).
         scale: the resolution scale, recorded as :class:`CacheWriter` does.
+        creator: may create the store and the group. A remote store has no lock
+            to create it under, so there only the scene's first unit creates
+            them and the others wait until they are made (units run in plan
+            order, so that unit never waits on them).
     """
 
-    def __init__(self, location: str | Path, scene: Scene, *, scale: float = 1.0):
+    def __init__(
+        self, location: str | Path, scene: Scene, *, scale: float = 1.0, creator: bool = True
+    ):
         self.location = str(location)
         self.scene = scene
         self.scale = float(scale)
+        self.creator = creator or not remote.is_remote(self.location)
         self.info: _StoreInfo | None = None
+
+    def _wait_for(self, made, what: str) -> None:
+        deadline = time.monotonic() + REMOTE_WAIT_S
+        while not made():
+            if time.monotonic() > deadline:
+                raise InputError(
+                    f"{self.location}: waited {REMOTE_WAIT_S / 60:.0f} min for the scene's first "
+                    f"unit to create {what}; run that unit (or the whole bake) first"
+                )
+            time.sleep(1.0)
 
     def _scene_attrs(self) -> dict:
         scene = self.scene
@@ -132,6 +151,8 @@ class SharedStore:
     def open(self) -> SharedStore:
         """Create the store if it is not there (once, under the creation lock), else check it."""
         if not self._exists():
+            if not self.creator:
+                self._wait_for(self._exists, "the store")
             with _creation_lock(self.location):
                 if not self._exists():
                     self._create()
@@ -189,6 +210,13 @@ class SharedStore:
         priors = self.info.group["priors"]
         # A group is made only once its attributes are written (they come last),
         # so one without them is still being created: wait for the creator.
+        if not _made(priors, name) and not self.creator:
+            self._wait_for(
+                lambda: _made(open_group(self.location, "r", consolidated=False)["priors"], name),
+                f"prior '{name}'",
+            )
+            self.open()
+            priors = self.info.group["priors"]
         if not _made(priors, name):
             with _creation_lock(self.location):
                 group = open_group(self.location, "r+", consolidated=False)

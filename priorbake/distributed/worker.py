@@ -90,7 +90,9 @@ class UnitRunner:
         key = (unit.store, unit.prior)
         if key not in self._stores:
             model = self.model
-            store = SharedStore(unit.store, scene, scale=self.request.scale).open()
+            store = SharedStore(
+                unit.store, scene, scale=self.request.scale, creator=unit.index == 0
+            ).open()
             prior = store.prior(
                 unit.prior,
                 prior_attrs(model),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -78,3 +80,32 @@ def test_bake_into_s3_reads_back_like_the_local_bake(dataset, serial_stores, s3_
                 np.testing.assert_array_equal(a, b)
     status = CliRunner().invoke(main, ["status", url, "--prior", model])
     assert status.exit_code == 0 and "6/6 views done, complete" in status.output
+
+
+def test_remote_units_wait_for_the_scene_s_first_unit(dataset, serial_stores, s3_bucket):
+    import threading
+
+    from priorbake.cache.remote import zarr_store
+    from priorbake.distributed.local import finish_done, run_local
+    from priorbake.distributed.plan import BakeRequest, plan_bake
+
+    request = BakeRequest(
+        "vggt",
+        SCENES[:1],
+        s3_bucket,
+        str(dataset["data"]),
+        str(dataset["weights"]["vggt"]),
+        options={"max_frames": 3, "context": 1},
+    )
+    units = plan_bake(request)
+    later: list = []
+    waiter = threading.Thread(target=lambda: later.extend(run_local(request, units[1:])))
+    waiter.start()  # no lock on object storage: it must not create the store itself
+    time.sleep(1.5)
+    assert waiter.is_alive() and not later
+    first = run_local(request, units[:1])
+    waiter.join(timeout=60)
+    assert [r.written for r in first + later] == [len(u.write) for u in units]
+    finish_done(units, always=True)
+    url = f"{s3_bucket}/{SCENES[0]}.zarr"
+    assert_stores_equal(zarr_store(url, read_only=True), serial_stores[("vggt", SCENES[0])])
