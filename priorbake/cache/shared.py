@@ -4,8 +4,9 @@ The rules that make it safe:
 
 * The store, its cameras and the prior group are created once, by whichever
   unit gets there first, under the store's writer lock (the kernel lock of
-  :mod:`priorbake.cache.lock`, held only for that moment); creation is idempotent, so the others find them made and only
-  check that they are the same scene and the same provenance.
+  :mod:`priorbake.cache.lock`, held only for that moment); creation is
+  idempotent, so the others find them made and only check that they are the
+  same scene and the same provenance.
 * A unit writes only its own views' chunks (and ``done`` last, per view) and
   one record of its own, ``priors/<prior>/units/<unit>.json``, whole; it never
   writes shared metadata (no attribute of the store or the group).
@@ -16,9 +17,9 @@ The rules that make it safe:
   ``priorbake status --finish``), derives the group's summary attributes
   from the ``done`` array and the unit records and consolidates the metadata.
 
-A remote store (``s3://``) has no file locks: there the driver or the job
-array hands every unit to exactly one worker, and creation and finishing run
-on the driver.
+A remote store (``s3://``) has no file locks: there only a scene's first
+unit creates the store and the group (the others wait for them), and the
+executors hand every unit to exactly one worker.
 """
 
 from __future__ import annotations
@@ -60,8 +61,9 @@ def _safe(key: str) -> str:
 def _creation_lock(location):
     """The store's writer lock (:class:`StoreLock`), waited for: creating and finishing are short.
 
-    The serial bake holds the same lock for its whole run, so a bake over
-    units and a serial bake of one store exclude each other.
+    The serial bake holds the same lock for its whole run, so it and the
+    creation or finishing of a bake over units exclude each other (units
+    already running are not stopped by a serial bake; do not mix the two).
     """
     if remote.is_remote(location):
         yield
