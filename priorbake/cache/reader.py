@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from priorbake.cache import remote
+from priorbake.cache.integrity import camera_problems, damaged_views
+from priorbake.cache.lock import lock_holder
 from priorbake.cache.store import ChunkReader, as_float32, open_group, read_flags
 from priorbake.cache.versions import NeedsMigration, read_element
 from priorbake.errors import InputError
@@ -41,6 +43,12 @@ class Cache:
     def __init__(self, path: str | Path):
         self.path = path if remote.is_remote(path) else Path(path)
         if not remote.exists(remote.join(self.path, "zarr.json")):
+            holder = None if remote.is_remote(self.path) else lock_holder(self.path)
+            if holder is not None:
+                raise InputError(
+                    f"{self.path}: the cache is being created by a running priorbake ({holder}); "
+                    f"open it when that run has finished"
+                )
             raise InputError(
                 f"{self.path}: no cache there; run `priorbake run` first or check the path"
             )
@@ -61,11 +69,22 @@ class Cache:
         self.group = group
         self.attrs = root.attrs
         self.version = root.version
-        cams = group["cameras"]
-        self.names: list[str] = list(cams.attrs["names"])
-        self.sizes = np.asarray(cams["sizes"][...], dtype=np.int32)
-        self.K = np.asarray(cams["K"][...], dtype=np.float64)
-        self.cam_from_world = np.asarray(cams["cam_from_world"][...], dtype=np.float64)
+        problems = camera_problems(group["cameras"]) if "cameras" in group else []
+        if problems:
+            raise InputError(
+                f"{problems[0]}; rerun `priorbake run` on the scene to write the cameras again"
+            )
+        try:
+            cams = group["cameras"]
+            self.names: list[str] = list(cams.attrs["names"])
+            self.sizes = np.asarray(cams["sizes"][...], dtype=np.int32)
+            self.K = np.asarray(cams["K"][...], dtype=np.float64)
+            self.cam_from_world = np.asarray(cams["cam_from_world"][...], dtype=np.float64)
+        except KeyError as exc:
+            raise InputError(
+                f"{self.path}: the store has no cameras ({exc}); it is damaged or was written "
+                f"by a run that did not commit: rerun `priorbake run` on it"
+            ) from None
 
     @property
     def scene(self) -> dict:
@@ -111,7 +130,13 @@ class Prior:
     def __init__(self, cache: Cache, name: str):
         self.cache = cache
         self.name = name
-        self.group = cache.group["priors"][name]
+        try:
+            self.group = cache.group["priors"][name]
+        except KeyError:
+            raise InputError(
+                f"{cache.path}: prior '{name}' is being replaced by a running priorbake "
+                f"(`--force`); open the cache again"
+            ) from None
         element = read_element(
             "prior",
             dict(self.group.attrs.get("priorbake_prior", {})),
@@ -120,17 +145,43 @@ class Prior:
         )
         self.attrs = element.attrs
         self.version = element.version
+        self.complete_views = element.version >= (1, 1)
         self.arrays = set(self.attrs["arrays"])
         self._readers: dict[str, ChunkReader] = {}
 
     def _chunk_reader(self, name: str) -> ChunkReader:
         reader = self._readers.get(name)
         if reader is None:
-            reader = self._readers[name] = ChunkReader(self.group[name])
+            reader = self._readers[name] = ChunkReader(self.group[name], self.cache.names)
         return reader
 
     def _chunk(self, name: str, index: int) -> np.ndarray:
-        return self._chunk_reader(name).read(index)
+        # Every chunk of a view marked done exists (format 1.1): a missing one is damage.
+        required = self.complete_views and bool(self.done[index])
+        return self._chunk_reader(name).read(index, required=required)
+
+    @property
+    def alignment(self) -> np.ndarray:
+        """(N, 3) float64 scale, shift, rmse per view (NaN for views not done)."""
+        out = np.full((len(self), 3), np.nan)
+        for i in np.flatnonzero(self.done):
+            out[i] = np.asarray(self._chunk("alignment", int(i)), dtype=np.float64).reshape(3)
+        return out
+
+    def validate_chunks(self) -> list[str]:
+        """Decode every chunk of the views marked done; one problem per damaged chunk.
+
+        Damaged views count as not done for this object from then on, so that
+        reports built on it skip them instead of raising.
+        """
+        damaged = damaged_views(
+            self.group, self.cache.names, decode=True, complete_views=self.complete_views
+        )
+        if damaged:
+            done = self.done.copy()
+            done[list(damaged)] = False
+            self.__dict__["done"] = done
+        return [problem for i in sorted(damaged) for problem in damaged[i]]
 
     @cached_property
     def done(self) -> np.ndarray:
@@ -139,6 +190,15 @@ class Prior:
     @property
     def names(self) -> list[str]:
         return self.cache.names
+
+    def state(self, key: str) -> np.ndarray | None:
+        """Per-view state ``state/<key>`` (N,): ``method``, ``failure``, ``failure_code``,
+        ``normal_source``, ...; None when the prior has none."""
+        if "state" not in self.group or key not in self.group["state"]:
+            return None
+        array = self.group["state"][key]
+        values = np.asarray(array[...])
+        return values.astype(object) if values.dtype.kind in "TUO" else values
 
     def __len__(self) -> int:
         return len(self.cache)
@@ -214,7 +274,7 @@ class Prior:
             K=self.cache.K[i].copy(),
             cam_from_world=self.cache.cam_from_world[i].copy(),
             alignment=np.asarray(self._chunk("alignment", i), dtype=np.float64).reshape(3),
-            done=bool(np.asarray(self._chunk("done", i)).reshape(-1)[0]),
+            done=bool(self.done[i]),
             loader=load,
         )
 

@@ -35,9 +35,9 @@ import numpy as np
 from priorbake.cache import remote
 from priorbake.cache.layout import ARRAY_DTYPES
 from priorbake.cache.lock import StoreLock
-from priorbake.cache.store import compressors, consolidate, open_group, read_flags
+from priorbake.cache.store import compressors, consolidate, create_array, open_group, read_flags
 from priorbake.cache.versions import read_element, stamp
-from priorbake.cache.writer import PROVENANCE_KEYS, PriorWriter, write_attrs
+from priorbake.cache.writer import PROVENANCE_KEYS, CacheWriter, PriorWriter, write_attrs
 from priorbake.errors import CacheLockedError, InputError
 from priorbake.scene.types import Scene
 
@@ -84,6 +84,14 @@ def _creation_lock(location):
         lock.release()
 
 
+def _state_arrays(prior: PriorWriter) -> None:
+    """The per-view state arrays every written view fills, made with the group: units
+    must not race to create them."""
+    prior._state_array("method", "")
+    prior._state_array("normal_source", "")
+    prior.rows("image_sha256", (32,), "uint8")
+
+
 def _made(priors, name: str) -> bool:
     return name in priors and "priorbake_prior" in priors[name].attrs
 
@@ -96,6 +104,10 @@ class _StoreInfo:
         self.group = group
         self.names = list(group["cameras"].attrs["names"])
         self.sizes = np.asarray(group["cameras/sizes"][...])
+        self.root_attrs = dict(group.attrs.get("priorbake", {}))
+
+    def begin_write(self) -> None:
+        """Units stamp nothing shared (the finishing step stamps ``updated``)."""
 
 
 class SharedStore:
@@ -112,11 +124,18 @@ class SharedStore:
     """
 
     def __init__(
-        self, location: str | Path, scene: Scene, *, scale: float = 1.0, creator: bool = True
+        self,
+        location: str | Path,
+        scene: Scene,
+        *,
+        scale: float = 1.0,
+        creator: bool = True,
+        scene_attrs: dict | None = None,
     ):
         self.location = str(location)
         self.scene = scene
         self.scale = float(scale)
+        self.extra_scene_attrs = dict(scene_attrs or {})
         self.creator = creator or not remote.is_remote(self.location)
         self.info: _StoreInfo | None = None
 
@@ -142,7 +161,23 @@ class SharedStore:
             "scale": self.scale,
             "split": scene.split,
             "has_sparse": scene.has_sparse,
+            **self.extra_scene_attrs,
         }
+
+    def _cache_writer(self) -> CacheWriter:
+        """The serial writer, entered (its lock taken) when it is free: a local store and its
+        prior groups are created by the same code as a serial bake's, in staging."""
+        deadline = time.monotonic() + LOCK_WAIT_S
+        while True:
+            writer = CacheWriter(
+                self.location, self.scene, scale=self.scale, scene_attrs=self.extra_scene_attrs
+            )
+            try:
+                return writer.__enter__()
+            except CacheLockedError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
 
     def _exists(self) -> bool:
         """Whether the store is made: its root attributes, written last, are there."""
@@ -155,9 +190,10 @@ class SharedStore:
         if not self._exists():
             if not self.creator:
                 self._wait_for(self._exists, "the store")
-            with _creation_lock(self.location):
-                if not self._exists():
-                    self._create()
+            if not remote.is_remote(self.location):
+                self._cache_writer().__exit__(None, None, None)
+            else:
+                self._create()
         group = open_group(self.location, "r+", consolidated=False)
         attrs = read_element("root", dict(group.attrs.get("priorbake", {})), self.location).attrs
         self.info = _StoreInfo(self.location, group)
@@ -180,8 +216,8 @@ class SharedStore:
         K = np.stack([np.asarray(v.K, dtype=np.float64) for v in scene.views])
         cfw = np.stack([np.asarray(v.cam_from_world, dtype=np.float64) for v in scene.views])
         for name, data in (("sizes", sizes), ("K", K), ("cam_from_world", cfw)):
-            arr = cams.create_array(
-                name, shape=data.shape, dtype=data.dtype, chunks=data.shape, overwrite=True
+            arr = create_array(
+                cams, name, shape=data.shape, dtype=data.dtype, chunks=data.shape, overwrite=True
             )
             arr[...] = data
         group.require_group("priors")
@@ -220,14 +256,21 @@ class SharedStore:
             self.open()
             priors = self.info.group["priors"]
         if not _made(priors, name):
-            with _creation_lock(self.location):
+            if remote.is_remote(self.location):
                 group = open_group(self.location, "r+", consolidated=False)
-                self.info = _StoreInfo(self.location, group)
-                if not _made(group["priors"], name):
-                    self._create_prior(group["priors"], name, attrs, has_depth, has_confidence)
-                    group = open_group(self.location, "r+", consolidated=False)
-                    self.info = _StoreInfo(self.location, group)
-                priors = group["priors"]
+                self._create_prior(group["priors"], name, attrs, has_depth, has_confidence)
+            else:
+                writer = self._cache_writer()
+                try:
+                    if not _made(writer.group["priors"], name):
+                        made = writer.prior(
+                            name, attrs, has_depth=has_depth, has_confidence=has_confidence
+                        )
+                        _state_arrays(made)
+                finally:
+                    writer.__exit__(None, None, None)
+            self.open()
+            priors = self.info.group["priors"]
         existing = dict(priors[name].attrs.get("priorbake_prior", {}))
         differs = [k for k in PROVENANCE_KEYS if existing.get(k) != attrs.get(k)]
         if differs:
@@ -269,7 +312,8 @@ class SharedStore:
                 shape, chunks = (n,), (1,)
             else:
                 shape, chunks = (n, height, width), (1, height, width)
-            group.create_array(
+            create_array(
+                group,
                 array,
                 shape=shape,
                 dtype=dtype,
@@ -278,7 +322,10 @@ class SharedStore:
                 compressors=compressors(dtype),
                 overwrite=True,  # what a creator that died part way left
             )
+        group.require_group("state")
         write_attrs("prior", group, full, where)
+        root = open_group(self.location, "r+", consolidated=False)
+        _state_arrays(PriorWriter(_StoreInfo(self.location, root), group))
 
     @contextmanager
     def unit_lock(self, prior: str, unit: str):

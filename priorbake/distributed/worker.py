@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from priorbake.bake.pipeline import BakeSummary, bake_passes, prior_attrs, scale_scene
+from priorbake.bake.provenance import scene_digests
 from priorbake.cache.shared import SharedStore, finish_prior
 from priorbake.distributed.plan import BakeRequest
 from priorbake.distributed.units import WorkUnit, units_for_scene
@@ -42,11 +43,16 @@ class _UnitPrior:
     def __init__(self, writer):
         self.writer = writer
         self.failed: dict[str, str] = {}
+        self.normal_sources: dict[str, int] = {}
 
     def write_view(self, index, **maps) -> None:
+        source = (maps.get("state") or {}).get("normal_source")
+        if source:
+            self.normal_sources[source] = self.normal_sources.get(source, 0) + 1
         self.writer.write_view(index, **maps)
 
-    def mark_failed(self, index: int, reason: str) -> None:
+    def mark_failed(self, index: int, reason: str, code: str = "prediction") -> None:
+        # In the unit's record, not in state/failure: units must not race to create that array.
         self.failed[self.writer.names[index]] = reason
 
 
@@ -91,7 +97,11 @@ class UnitRunner:
         if key not in self._stores:
             model = self.model
             store = SharedStore(
-                unit.store, scene, scale=self.request.scale, creator=unit.index == 0
+                unit.store,
+                scene,
+                scale=self.request.scale,
+                creator=unit.index == 0,
+                scene_attrs=scene_digests(self._scenes[0]),
             ).open()
             prior = store.prior(
                 unit.prior,
@@ -142,9 +152,7 @@ class UnitRunner:
             summary = BakeSummary(Path(unit.store), unit.prior, self.model.name, len(unit.write))
             sink = _UnitPrior(prior)
             todo = [(b, list(b.write)) for b in unit.passes]
-            normal_sources = bake_passes(
-                original, scene, self.model, sink, todo, summary, progress=progress
-            )
+            bake_passes(original, scene, self.model, sink, todo, summary, progress=progress)
             store.write_record(
                 unit.prior,
                 unit.key,
@@ -153,7 +161,7 @@ class UnitRunner:
                     "write": [scene.views[i].name for i in unit.write],
                     "methods": dict(sorted(summary.methods.items())),
                     "failed": dict(sorted(sink.failed.items())),
-                    "normal_sources": dict(sorted(normal_sources.items())),
+                    "normal_sources": dict(sorted(sink.normal_sources.items())),
                 },
             )
         result.written = summary.written

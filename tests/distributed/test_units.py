@@ -173,11 +173,13 @@ def test_shards_in_two_processes_at_once_equal_serial(dataset, serial_stores, tm
 def test_unit_lock_excludes_the_same_unit_only(dataset, tmp_path):
     req = request(dataset, "depth-anything-v2", tmp_path, unit_views=3)
     units = [u for u in plan_bake(req) if u.scene_id == "dtu/scan1"]
-    store = SharedStore(units[0].store, load_scene("dtu/scan1", dataset["data"])).open()
-    with store.unit_lock(units[0].prior, units[0].key):
+    store = SharedStore(units[0].store, load_scene("dtu/scan1", dataset["data"]))
+    run_local(req, units[1:2])  # makes the store and the group
+    with store.open().unit_lock(units[0].prior, units[0].key):
         with pytest.raises(CacheLockedError, match=f"unit {units[0].key} is being baked"):
             run_local(req, units[:1])
-        assert run_local(req, units[1:])[0].written == 3
+        assert run_local(req, units[1:])[0].skipped == 3  # another unit is free (and done)
+    assert run_local(req, units[:1])[0].written == 3
 
 
 def test_unit_run_twice_writes_identical_bytes(dataset, tmp_path):
