@@ -47,8 +47,9 @@ class StoreLock:
     :class:`InputError` when the filesystem cannot lock files.
     """
 
-    def __init__(self, store: Path):
-        self.path = Path(store) / LOCK_NAME
+    def __init__(self, store: Path, name: str = LOCK_NAME):
+        # ``name``: another lock file in the store (work units lock one each).
+        self.path = Path(store) / name
         self._fd: int | None = None
 
     @property

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from priorbake.cache import remote
 from priorbake.cache.integrity import camera_problems, damaged_views
 from priorbake.cache.lock import lock_holder
 from priorbake.cache.store import ChunkReader, open_group, read_flags
@@ -85,17 +86,21 @@ _TORCH_DTYPES = {"float32": "float32", "float16": "float16", "float64": "float64
 
 
 def open_cache(path: str | Path) -> Cache:
-    """Open a cache store for reading; validates its attributes and version."""
-    return Cache(Path(path))
+    """Open a cache store for reading; validates its attributes and version.
+
+    ``path`` is a ``.zarr`` folder or a URL (``s3://bucket/priors/dtu/scan24.zarr``,
+    through zarr's fsspec store; the ``s3`` extra).
+    """
+    return Cache(path)
 
 
 class Cache:
     """A scene's cache: cameras and prior groups."""
 
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        if not (self.path / "zarr.json").is_file():
-            holder = lock_holder(self.path)
+    def __init__(self, path: str | Path):
+        self.path = path if remote.is_remote(path) else Path(path)
+        if not remote.exists(remote.join(self.path, "zarr.json")):
+            holder = None if remote.is_remote(self.path) else lock_holder(self.path)
             if holder is not None:
                 raise InputError(
                     f"{self.path}: the cache is being created by a running priorbake ({holder}); "
@@ -108,7 +113,7 @@ class Cache:
         try:
             root = read_element("root", dict(group.attrs.get("priorbake", {})), self.path)
             for name in sorted(group["priors"].group_keys()) if "priors" in group else []:
-                where = self.path / "priors" / name
+                where = remote.join(self.path, "priors", name)
                 attrs = dict(group["priors"][name].attrs.get("priorbake_prior", {}))
                 read_element("prior", attrs, where, default_version=root.attrs["version"])
         except NeedsMigration:
@@ -192,7 +197,7 @@ class Prior:
         element = read_element(
             "prior",
             dict(self.group.attrs.get("priorbake_prior", {})),
-            cache.path / "priors" / name,
+            remote.join(cache.path, "priors", name),
             default_version=cache.attrs["version"],
         )
         self.attrs = element.attrs
