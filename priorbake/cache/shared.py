@@ -33,11 +33,18 @@ from pathlib import Path
 import numpy as np
 
 from priorbake.cache import remote
-from priorbake.cache.layout import ARRAY_DTYPES
 from priorbake.cache.lock import StoreLock
-from priorbake.cache.store import compressors, consolidate, create_array, open_group, read_flags
+from priorbake.cache.store import consolidate, create_array, open_group, read_flags
 from priorbake.cache.versions import read_element, stamp
-from priorbake.cache.writer import PROVENANCE_KEYS, CacheWriter, PriorWriter, write_attrs
+from priorbake.cache.writer import (
+    PROVENANCE_KEYS,
+    CacheWriter,
+    PriorWriter,
+    create_prior_arrays,
+    new_prior_attrs,
+    prior_array_names,
+    write_attrs,
+)
 from priorbake.errors import CacheLockedError, InputError
 from priorbake.scene.types import Scene
 
@@ -281,47 +288,12 @@ class SharedStore:
         return PriorWriter(self.info, priors[name])
 
     def _create_prior(self, priors, name, attrs, has_depth, has_confidence) -> None:
-        sizes = self.info.sizes
-        n = len(sizes)
-        width, height = int(sizes[:, 0].max()), int(sizes[:, 1].max())
-        arrays = ["normal", "alignment", "done"]
-        if has_depth:
-            arrays = ["depth", "depth_model", *arrays]
-        if has_confidence:
-            arrays += ["confidence", "confidence_raw"]
-        arrays = sorted(arrays)
-        now = _now()
-        full = {
-            **attrs,
-            "arrays": arrays,
-            "status": "partial",
-            "failed": {},
-            "created": now,
-            "updated": now,
-        }
+        full = new_prior_attrs(attrs, prior_array_names(has_depth, has_confidence))
         where = remote.join(self.location, "priors", name)
         read_element("prior", stamp("prior", full), where)  # validated before anything is made
         group = priors.require_group(name)
-        for array in arrays:
-            dtype = ARRAY_DTYPES[array]
-            if array == "normal":
-                shape, chunks = (n, height, width, 3), (1, height, width, 3)
-            elif array == "alignment":
-                shape, chunks = (n, 3), (1, 3)
-            elif array == "done":
-                shape, chunks = (n,), (1,)
-            else:
-                shape, chunks = (n, height, width), (1, height, width)
-            create_array(
-                group,
-                array,
-                shape=shape,
-                dtype=dtype,
-                chunks=chunks,
-                fill_value=False if dtype == "bool" else np.nan,
-                compressors=compressors(dtype),
-                overwrite=True,  # what a creator that died part way left
-            )
+        # overwrite: what a creator that died part way left
+        create_prior_arrays(group, full["arrays"], self.info.sizes, overwrite=True)
         group.require_group("state")
         write_attrs("prior", group, full, where)
         root = open_group(self.location, "r+", consolidated=False)

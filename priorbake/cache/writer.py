@@ -50,7 +50,10 @@ __all__ = [
     "STAGING",
     "CacheWriter",
     "PriorWriter",
+    "create_prior_arrays",
     "migrate",
+    "new_prior_attrs",
+    "prior_array_names",
     "write_attrs",
 ]
 
@@ -67,6 +70,56 @@ _STATE = {
     "failure": (str, ""),
     "failure_code": ("uint8", 0),
 }
+
+
+def prior_array_names(has_depth: bool, has_confidence: bool) -> list[str]:
+    """The arrays of a new prior group, sorted: what a model gives decides which."""
+    arrays = ["normal", "alignment", "done"]
+    if has_depth:
+        arrays = ["depth", "depth_model", "alignment_method", *arrays]
+    if has_confidence:
+        arrays += ["confidence", "confidence_raw"]
+    return sorted(arrays)
+
+
+def new_prior_attrs(attrs: dict, arrays: list[str]) -> dict:
+    """A new prior group's ``priorbake_prior`` attributes: the model's, its arrays, partial."""
+    now = _now()
+    return {**attrs, "arrays": arrays, "status": "partial", "failed": {}, "created": now,
+            "updated": now}  # fmt: skip
+
+
+def create_prior_arrays(
+    group, arrays: list[str], sizes: np.ndarray, *, overwrite: bool = False
+) -> None:
+    """Create a prior group's arrays (one view per chunk, padded to the largest view) and the
+    state arrays every rerun expects from the start.
+
+    Args:
+        group: the zarr group of the prior.
+        arrays: from :func:`prior_array_names`.
+        sizes: (V, 2) int (width, height) of the views.
+        overwrite: replace arrays that exist (what a creator that died part way left).
+    """
+    n = len(sizes)
+    width, height = int(sizes[:, 0].max()), int(sizes[:, 1].max())
+    for array in arrays:
+        dtype = ARRAY_DTYPES[array]
+        if array == "normal":
+            shape, chunks = (n, height, width, 3), (1, height, width, 3)
+        elif array == "alignment":
+            shape, chunks = (n, 3), (1, 3)
+        elif array in ("done", "alignment_method"):
+            shape, chunks = (n,), (1,)
+        else:
+            shape, chunks = (n, height, width), (1, height, width)
+        create_array(group, array, shape=shape, dtype=dtype, chunks=chunks,
+                     fill_value=_fill(dtype), compressors=compressors(dtype), overwrite=overwrite)  # fmt: skip
+    state = group.require_group("state")
+    for key in ("failure", "failure_code"):  # present from the start, as in any rerun
+        dtype, fill = _STATE[key]
+        create_array(state, key, shape=(n,), dtype=dtype, chunks=(1,), fill_value=fill,
+                     compressors=None if dtype is str else compressors(dtype), overwrite=overwrite)  # fmt: skip
 
 
 def _now() -> str:
@@ -429,24 +482,7 @@ class CacheWriter:
         return self._create_prior(name, attrs, has_depth, has_confidence, staged=False)
 
     def _create_prior(self, name, attrs, has_depth, has_confidence, *, staged) -> PriorWriter:
-        sizes = self.sizes
-        n = len(sizes)
-        width, height = int(sizes[:, 0].max()), int(sizes[:, 1].max())
-        arrays = ["normal", "alignment", "done"]
-        if has_depth:
-            arrays = ["depth", "depth_model", "alignment_method", *arrays]
-        if has_confidence:
-            arrays += ["confidence", "confidence_raw"]
-        arrays = sorted(arrays)
-        now = _now()
-        full = {
-            **attrs,
-            "arrays": arrays,
-            "status": "partial",
-            "failed": {},
-            "created": now,
-            "updated": now,
-        }
+        full = new_prior_attrs(attrs, prior_array_names(has_depth, has_confidence))
         where = self.path / "priors" / name
         read_element("prior", stamp("prior", full), where)  # refused before anything is made
         self.begin_write()
@@ -454,30 +490,7 @@ class CacheWriter:
         _remove(staging)
         staging.mkdir(parents=True)
         group = open_group(staging, "w")
-        for array in arrays:
-            dtype = ARRAY_DTYPES[array]
-            if array == "normal":
-                shape, chunks = (n, height, width, 3), (1, height, width, 3)
-            elif array == "alignment":
-                shape, chunks = (n, 3), (1, 3)
-            elif array in ("done", "alignment_method"):
-                shape, chunks = (n,), (1,)
-            else:
-                shape, chunks = (n, height, width), (1, height, width)
-            create_array(
-                group,
-                array,
-                shape=shape,
-                dtype=dtype,
-                chunks=chunks,
-                fill_value=_fill(dtype),
-                compressors=compressors(dtype),
-            )
-        state = group.require_group("state")
-        for key in ("failure", "failure_code"):  # present from the start, as in any rerun
-            dtype, fill = _STATE[key]
-            create_array(state, key, shape=(n,), dtype=dtype, chunks=(1,), fill_value=fill,
-                         compressors=None if dtype is str else compressors(dtype))  # fmt: skip
+        create_prior_arrays(group, full["arrays"], self.sizes)
         write_attrs("prior", group, full, where)
         if staged:
             return PriorWriter(self, group, staged=staging)
