@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from priorbake.errors import InputError
-from priorbake.models.base import Batch, PriorModel
+from priorbake.models.base import Batch, DepthKind, PriorModel
 from priorbake.scene.types import Scene
 
 __all__ = [
@@ -184,7 +184,7 @@ class _SingleViewPlanner(PriorModel):
     """One view per pass (the default plan), for a single-view model's name."""
 
     kind = "monocular"
-    depth_kind = "none"
+    depth_kind = DepthKind.NONE
 
     def __init__(self, name: str):
         self.name = name

@@ -190,7 +190,7 @@ def make_tensor(rgb: np.ndarray, policy: InputPolicy, plan: InputPlan) -> np.nda
                 plane += np.float32(lo)
             else:
                 np.copyto(plane, rgb[..., source])
-            if policy.mean is not None:
+            if policy.mean is not None and policy.std is not None:
                 plane -= np.float32(policy.mean[c])
                 plane /= np.float32(policy.std[c])
         return out
