@@ -71,7 +71,7 @@ def os_error_line(exc: OSError) -> str:
     """``<path>: <what>; <what to do>`` for an OSError (the views already written are kept)."""
     path = exc.filename if exc.filename is not None else "(unknown file)"
     what = exc.strerror or exc.__class__.__name__
-    hint = _OS_HINTS.get(exc.errno, "check the path, then rerun the same command to resume")
+    hint = _OS_HINTS.get(exc.errno or 0, "check the path, then rerun the same command to resume")
     return f"{path}: {what}; {hint} (the views already written are kept)"
 
 

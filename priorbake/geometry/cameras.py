@@ -112,7 +112,11 @@ def neighbour_baseline(centres: np.ndarray) -> float:
 
 
 def neighbour_scores(
-    centres: np.ndarray, axes: np.ndarray, baseline: float, rows: np.ndarray, cols: np.ndarray
+    centres: np.ndarray,
+    axes: np.ndarray,
+    baseline: float,
+    rows: int | np.ndarray,
+    cols: np.ndarray,
 ) -> np.ndarray:
     """The neighbour distance of :func:`view_neighbours` between views ``rows`` and ``cols``.
 
