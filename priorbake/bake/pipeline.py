@@ -42,7 +42,15 @@ from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel
 from priorbake.scene.images import LoadedImage, load_image
 from priorbake.scene.types import Scene, View
 
-__all__ = ["MIN_MAP_SIDE", "BakeSummary", "bake", "bake_passes", "prior_attrs", "scale_scene"]
+__all__ = [
+    "MIN_MAP_SIDE",
+    "BakeSummary",
+    "bake",
+    "bake_passes",
+    "prior_attrs",
+    "scale_scene",
+    "summary_attrs",
+]
 
 #: The shortest side, in pixels, that a --scale may leave a view's maps.
 MIN_MAP_SIDE = 16
@@ -593,15 +601,28 @@ def _run_passes(original, scene, model, todo, writer, summary, prefetch, pool, e
 
 def _finish_attrs(prior: PriorWriter, model: PriorModel, writer: _Writer) -> None:
     """The prior's summary attributes, derived from its per-view arrays alone."""
+    update = summary_attrs(prior)
+    if writer.seams is not None:
+        update["windows"] = _window_attrs(writer.seams, prior.names)
+    prior.update_attrs(update)
+
+
+def summary_attrs(prior: PriorWriter) -> dict:
+    """The ``depth`` and ``normal`` summary of a prior group, derived from its per-view
+    state arrays (``done``, ``state/method``, ``state/unaligned_reason``,
+    ``state/normal_source``) and its recorded attributes alone, so a resumed bake, a
+    bake over work units and an uninterrupted one end with the same attributes."""
     attrs = prior.attrs
     done = prior.done
+    depth_kind = DepthKind(attrs["depth"]["kind"])
+    mode = attrs.get("options", {}).get("alignment", "view")
     stored = prior.read_state("method")
     methods = {}
     if stored is not None:
         counts = Counter(str(m) for m, d in zip(stored, done, strict=True) if d and m)
         methods = dict(sorted(counts.items()))
     depth = dict(attrs["depth"])
-    if model.depth_kind not in (DepthKind.SCENE, DepthKind.NONE):
+    if depth_kind not in (DepthKind.SCENE, DepthKind.NONE):
         aligned = {
             "sparse" if m in _SPARSE_METHODS else m
             for m in methods
@@ -631,22 +652,19 @@ def _finish_attrs(prior: PriorWriter, model: PriorModel, writer: _Writer) -> Non
             depth.pop("note", None)
         depth["alignment"] = {
             "views": methods,
-            "space": "inverse_depth" if model.depth_kind == DepthKind.DISPARITY else "depth",
+            "space": "inverse_depth" if depth_kind == DepthKind.DISPARITY else "depth",
             "rmse_units": "scene",
-            "mode": getattr(model, "alignment", "view"),
+            "mode": mode,
             "acceptance": acceptance_attrs(),
             "unaligned": reasons,
         }
-    update = {}
-    if writer.seams is not None:
-        update["windows"] = _window_attrs(writer.seams, prior.names)
     normal = dict(attrs["normal"])
     sources = prior.read_state("normal_source")
     if sources is not None:
         found = {str(s) for s, d in zip(sources, done, strict=True) if d and s}
         if found:
             normal["source"] = "model" if "model" in found else "depth"
-    prior.update_attrs({"depth": depth, "normal": normal, **update})
+    return {"depth": depth, "normal": normal}
 
 
 def _window_attrs(seams: _ContextCheck, names: list[str]) -> dict:

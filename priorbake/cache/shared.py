@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
@@ -346,12 +347,15 @@ def read_unit_records(location: str | Path, prior: str) -> list[dict]:
     return sorted(records, key=lambda r: r["unit"])
 
 
-def finish_prior(location: str | Path, prior: str) -> dict:
+def finish_prior(
+    location: str | Path, prior: str, derive: Callable[[PriorWriter], dict] | None = None
+) -> dict:
     """Derive a prior group's summary attributes from its arrays and unit records.
 
     ``status`` from the ``done`` array; ``failed`` (views not done whose last
-    unit failed them), the alignment methods and the normals' source from the
-    unit records. Then the store's metadata is consolidated. Run it once
+    unit failed them) from the unit records; ``derive(prior)`` returns the rest of
+    the summary from the per-view arrays (the bake's
+    :func:`priorbake.bake.pipeline.summary_attrs`, which a serial bake uses too). Then the store's metadata is consolidated. Run it once
     after the last unit; running it again gives the same attributes.
 
     Returns:
@@ -379,22 +383,9 @@ def finish_prior(location: str | Path, prior: str) -> dict:
                 normal_sources[source] = normal_sources.get(source, 0) + count
         index = {n: i for i, n in enumerate(names)}
         failed = {v: r for v, r in sorted(failed.items()) if not done[index[v]]}
-        depth = dict(attrs["depth"])
-        if depth["kind"] not in ("scene", "none"):
-            depth.update(_alignment_attrs(depth["kind"], methods))
-        normal = dict(attrs["normal"])
-        if normal_sources:
-            normal["source"] = "model" if normal_sources.get("model") else "depth"
+        derived = derive(PriorWriter(_StoreInfo(location, group), pgroup)) if derive else {}
         status = "complete" if bool(done.all()) else "partial"
-        attrs.update(
-            {
-                "depth": depth,
-                "normal": normal,
-                "failed": failed,
-                "status": status,
-                "updated": _now(),
-            }
-        )
+        attrs.update({**derived, "failed": failed, "status": status, "updated": _now()})
         write_attrs("prior", pgroup, attrs, remote.join(location, "priors", prior))
         root = dict(group.attrs["priorbake"])
         root["updated"] = attrs["updated"]
@@ -407,28 +398,3 @@ def finish_prior(location: str | Path, prior: str) -> dict:
         "failed": failed,
         "units": len(records),
     }
-
-
-def _alignment_attrs(kind: str, methods: dict[str, int]) -> dict:
-    """The ``depth`` section's alignment keys, as the serial bake derives them."""
-    out: dict = {}
-    aligned = [m for m in ("sparse", "sim3") if methods.get(m)]
-    unaligned = methods.get("none", 0)
-    if aligned and not unaligned:
-        out["aligned"], out["units"] = (aligned[0] if len(aligned) == 1 else "partial"), "scene"
-    elif aligned:
-        out["aligned"], out["units"] = "partial", "scene"
-    else:
-        out["aligned"], out["units"] = "none", "model"
-    if unaligned:
-        sim = ", no predicted cameras" if kind != "relative" else ", no usable similarity"
-        out["note"] = (
-            f"{unaligned} views not aligned to scene units (no sparse points{sim}): depth and "
-            "alignment are NaN, the model's output is kept in depth_model"
-        )
-    out["alignment"] = {
-        "views": dict(sorted(methods.items())),
-        "space": "inverse_depth" if kind == "disparity" else "depth",
-        "rmse_units": "scene",
-    }
-    return out

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from priorbake.cache.shared import finish_prior
 from priorbake.distributed.plan import BakeRequest
 from priorbake.distributed.units import WorkUnit
-from priorbake.distributed.worker import UnitResult, UnitRunner
+from priorbake.distributed.worker import UnitResult, UnitRunner, finish
 
 __all__ = ["finish_done", "run_local"]
 
@@ -50,5 +49,5 @@ def finish_done(units: list[WorkUnit], *, always: bool = False) -> dict[tuple[st
             group = open_group(location, "r", consolidated=False)
             if not bool(read_flags(group["priors"][prior]["done"]).all()):
                 continue
-        finished[(location, prior)] = finish_prior(location, prior)
+        finished[(location, prior)] = finish(location, prior)
     return finished

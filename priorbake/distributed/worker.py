@@ -11,14 +11,20 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from priorbake.bake.pipeline import BakeSummary, bake_passes, prior_attrs, scale_scene
+from priorbake.bake.pipeline import (
+    BakeSummary,
+    bake_passes,
+    prior_attrs,
+    scale_scene,
+    summary_attrs,
+)
 from priorbake.bake.provenance import scene_digests
 from priorbake.cache.shared import SharedStore, finish_prior
 from priorbake.distributed.plan import BakeRequest
 from priorbake.distributed.units import WorkUnit, units_for_scene
 from priorbake.errors import InputError
 
-__all__ = ["UnitResult", "UnitRunner", "finish_stores"]
+__all__ = ["UnitResult", "UnitRunner", "finish", "finish_stores"]
 
 
 @dataclass
@@ -175,7 +181,13 @@ class UnitRunner:
             self._model.close()
 
 
+def finish(location: str, prior: str) -> dict:
+    """The finishing step of one prior group of a store: status, failures, and the summary
+    attributes derived from the arrays exactly as a serial bake derives them."""
+    return finish_prior(location, prior, derive=summary_attrs)
+
+
 def finish_stores(units: list[WorkUnit]) -> dict[tuple[str, str], dict]:
     """The finishing step of every (store, prior) the units wrote into."""
     targets = sorted({(u.store, u.prior) for u in units})
-    return {t: finish_prior(*t) for t in targets}
+    return {t: finish(*t) for t in targets}
