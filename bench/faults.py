@@ -69,6 +69,9 @@ def priorbake(args, cwd, **kwargs) -> subprocess.Popen:
         stderr=subprocess.PIPE,
         text=True,
         env=ENV,
+        # A harness started in the background (nohup, `&`) inherits SIGINT ignored, and
+        # Python then keeps it ignored: give each run the default, as a terminal does.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
         **kwargs,
     )
 
@@ -436,10 +439,10 @@ def inputs(work: Path) -> None:
                 good = good and n == 0
         rows.append((label, good, code, line))
 
-    # Full disk: a 1 MiB tmpfs.
+    # Full disk: a tmpfs smaller than the store.
     full = work / "full"
-    if _mount(full, "size=600k"):
-        check("full disk (600 KiB tmpfs)", [*base, "--cache-dir", full], 2)
+    if _mount(full, "size=160k"):
+        check("full disk (160 KiB tmpfs)", [*base, "--cache-dir", full], 2)
         rows[-1] = (*rows[-1][:1], rows[-1][1] and not leftovers(full), *rows[-1][2:])
         subprocess.run(["umount", str(full)])
     # Read-only cache folder: a tmpfs mounted read-only.
