@@ -11,7 +11,9 @@ model never waits on I/O.
 from __future__ import annotations
 
 import contextlib
+import os
 import queue
+import sys
 import threading
 import time
 from collections import Counter
@@ -36,7 +38,7 @@ from priorbake.cache.writer import CacheWriter, PriorWriter
 from priorbake.errors import InputError
 from priorbake.geometry.confidence import normalize_confidence
 from priorbake.geometry.resample import scale_intrinsics
-from priorbake.models.base import Batch, BatchResult, PriorModel
+from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel
 from priorbake.scene.images import LoadedImage, load_image
 from priorbake.scene.types import Scene, View
 
@@ -44,6 +46,15 @@ __all__ = ["MIN_MAP_SIDE", "BakeSummary", "bake", "prior_attrs", "scale_scene"]
 
 #: The shortest side, in pixels, that a --scale may leave a view's maps.
 MIN_MAP_SIDE = 16
+
+#: How much lower (a nice increment, Linux) the decode and writer threads run than
+#: the model's: on a CPU they share the cores with onnxruntime's threads, and the
+#: model, which everything waits on, should not wait for them. bench/bench_bake.py
+#: compares values: +19 kept the model's own time closest to its time alone, but on
+#: a machine busy with other work +19 threads starve (a 5-view bake once took 8x
+#: longer), so the default is +10 (about 1/9 of a contended core's share).
+#: PRIORBAKE_HELPER_NICE sets it; 0 turns it off.
+HELPER_NICE = int(os.environ.get("PRIORBAKE_HELPER_NICE", "10"))
 
 _NOTE_UNALIGNED = (
     "not aligned to scene units ({why}): depth and alignment are NaN, "
@@ -109,7 +120,7 @@ def scale_scene(scene: Scene, scale: float) -> Scene:
 def prior_attrs(model: PriorModel) -> dict:
     """The prior group's attributes before any view is written."""
     base = model.attrs()
-    kind = model.depth_kind
+    kind = DepthKind(model.depth_kind)
     return {
         "model": base["model"],
         "kind": model.kind,
@@ -119,13 +130,30 @@ def prior_attrs(model: PriorModel) -> dict:
         "options": base.get("options", {}),
         "outputs": base.get("outputs", {}),
         "depth": {
-            "kind": kind,
-            "units": "scene" if kind == "scene" else "model",
-            "aligned": "native" if kind == "scene" else "none",
+            "kind": kind.value,
+            "units": "scene" if kind is DepthKind.SCENE else "model",
+            "aligned": "native" if kind is DepthKind.SCENE else "none",
         },
         "normal": {"frame": "opencv_camera", "source": "none"},
         "confidence": {"normalization": "minmax" if model.has_confidence else "none"},
     }
+
+
+def _lower_priority() -> None:
+    """Run the calling thread :data:`HELPER_NICE` below its current priority.
+
+    Linux schedules threads as tasks, so setpriority on the thread's native id
+    changes that thread only (elsewhere the id is not a pid: nothing is done).
+    """
+    if HELPER_NICE <= 0 or not sys.platform.startswith("linux"):
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(
+            os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + HELPER_NICE)
+        )
+    except OSError:  # not permitted here: run at the normal priority
+        pass
 
 
 def _load(view: View, size: tuple[int, int]) -> LoadedImage:
@@ -205,11 +233,12 @@ class _ContextCheck:
         self.thumbs[i] = None if depth is None else _thumbnail(depth)
         pending = np.array(self.pending.read(i))
         waiting = [s for s in range(len(self.slots[i])) if np.isfinite(pending[s]).any()]
-        if self.thumbs[i] is None or not waiting:
+        own = self.thumbs[i]
+        if own is None or not waiting:
             return
-        h, w = self.thumbs[i].shape
+        h, w = own.shape
         for s in waiting:
-            self._record(i, s, _relative_difference(pending[s, :h, :w], self.thumbs[i]))
+            self._record(i, s, _relative_difference(pending[s, :h, :w], own))
         self.pending.clear(i)
 
     def context(self, i: int, batch: Batch, depth: np.ndarray) -> None:
@@ -243,10 +272,11 @@ class _Writer(threading.Thread):
         # holds a whole pass's outputs.
         self.inbox: queue.Queue = queue.Queue(maxsize=1)
         self.error: BaseException | None = None
-        self.image_digests: np.ndarray | None = None
+        self.image_digests: np.ndarray = np.zeros((len(scene.views), 32), np.uint8)
         self.seams: _ContextCheck | None = None
 
     def run(self) -> None:
+        _lower_priority()
         while True:
             item = self.inbox.get()
             if item is None:
@@ -323,6 +353,8 @@ class _Writer(threading.Thread):
             self._check_context(planned, batch, result, masks, offered)
 
     def _check_context(self, planned, batch, result, masks, offered) -> None:
+        seams = self.seams
+        assert seams is not None
         for j in batch.run:
             pred = result.predictions.get(j)
             if j in planned.write or pred is None or pred.depth_model is None:
@@ -338,7 +370,7 @@ class _Writer(threading.Thread):
                 offered,
             )
             if alignment.aligned:
-                self.seams.context(j, planned, np.asarray(depth, np.float32))
+                seams.context(j, planned, np.asarray(depth, np.float32))
 
 
 def bake(
@@ -374,7 +406,9 @@ def bake(
     batches = model.plan(scene)
     group_name = name or model.name
     summary = BakeSummary(Path(cache_path), group_name, model.name, total=len(scene.views))
-    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="priorbake-decode") as pool:
+    with ThreadPoolExecutor(
+        max_workers=2, thread_name_prefix="priorbake-decode", initializer=_lower_priority
+    ) as pool:
         # The first pass decodes while the store is opened: it is read-only work,
         # and most bakes start with it (a resumed one drops it unused).
         early = pool.submit(_decode, original, scene, model, batches[0]) if batches else None
@@ -428,7 +462,7 @@ def _bake(
         prior = cache.prior(
             group_name,
             prior_attrs(model),
-            has_depth=model.depth_kind != "none",
+            has_depth=model.depth_kind != DepthKind.NONE,
             has_confidence=model.has_confidence,
             force=force,
         )
@@ -454,7 +488,7 @@ def _bake(
             on_start(to_write, summary.skipped)
         writer = _Writer(scene, model, prior, summary, progress)
         writer.image_digests = images
-        if model.depth_kind not in ("scene", "none") and any(
+        if model.depth_kind not in (DepthKind.SCENE, DepthKind.NONE) and any(
             set(b.run) - set(b.write) for b in batches
         ):
             writer.seams = _ContextCheck(batches, prior, done)
@@ -570,7 +604,7 @@ def _finish_attrs(prior: PriorWriter, model: PriorModel, writer: _Writer) -> Non
         counts = Counter(str(m) for m, d in zip(stored, done, strict=True) if d and m)
         methods = dict(sorted(counts.items()))
     depth = dict(attrs["depth"])
-    if model.depth_kind not in ("scene", "none"):
+    if model.depth_kind not in (DepthKind.SCENE, DepthKind.NONE):
         aligned = {
             "sparse" if m in _SPARSE_METHODS else m
             for m in methods
@@ -600,7 +634,7 @@ def _finish_attrs(prior: PriorWriter, model: PriorModel, writer: _Writer) -> Non
             depth.pop("note", None)
         depth["alignment"] = {
             "views": methods,
-            "space": "inverse_depth" if model.depth_kind == "disparity" else "depth",
+            "space": "inverse_depth" if model.depth_kind == DepthKind.DISPARITY else "depth",
             "rmse_units": "scene",
             "mode": getattr(model, "alignment", "view"),
             "acceptance": acceptance_attrs(),

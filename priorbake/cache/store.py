@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import warnings
 from pathlib import Path
+from typing import Any, Literal
 
 import cv2
 import google_crc32c
@@ -24,6 +26,7 @@ __all__ = [
     "as_float32",
     "compressors",
     "consolidate",
+    "copy_cast",
     "create_array",
     "open_group",
     "read_flags",
@@ -31,17 +34,68 @@ __all__ = [
 
 _SHUFFLE = {"noshuffle": Blosc.NOSHUFFLE, "shuffle": Blosc.SHUFFLE, "bitshuffle": Blosc.BITSHUFFLE}
 
-# Blosc's own threads decode the blocks of one chunk in parallel.
-blosc.use_threads = True
+# numcodecs' default (use_threads None): a call from the main thread uses Blosc's
+# own threads (the blocks of one chunk in parallel); a call from any other thread
+# runs single-threaded on its own context, without the global lock, so the
+# reader's decode threads really run side by side (bench/bench_reader.py).
+blosc.use_threads = None
 blosc.set_nthreads(max(1, min(8, os.cpu_count() or 1)))
 
 
+def _as_rows(x: np.ndarray) -> np.ndarray:
+    """An (h, w) or (h, w, c) array as (h, w * c) (a view: rows stay as they are)."""
+    return x if x.ndim == 2 else x.reshape(x.shape[0], -1)
+
+
+def copy_cast(src: np.ndarray, out: np.ndarray) -> None:
+    """``out[...] = src`` with a cast; float16 -> float32 through OpenCV, whose
+    vectorised conversion is several times faster than numpy's here (exact)."""
+    if (
+        src.dtype == np.float16
+        and out.dtype == np.float32
+        and out.shape == src.shape
+        and out.flags.c_contiguous
+        and src.ndim in (2, 3)
+        and src.strides[-1] == src.itemsize
+        and (src.ndim == 2 or src.strides[1] == src.itemsize * src.shape[2])
+        and src.size
+    ):
+        dst = _as_rows(out)
+        got = cv2.multiply(_as_rows(src), 1.0, dst=dst, dtype=cv2.CV_32F)
+        if got is dst or np.shares_memory(got, dst):
+            return
+    np.copyto(out, src, casting="unsafe")
+
+
 def as_float32(x: np.ndarray) -> np.ndarray:
-    """A float32 copy of a stored map; float16 goes through OpenCV, whose
-    vectorised conversion is several times faster than numpy's here."""
-    if x.dtype == np.float16 and x.ndim in (2, 3) and (x.ndim == 2 or x.shape[2] <= 4) and x.size:
-        return cv2.multiply(x, 1.0, dtype=cv2.CV_32F).reshape(x.shape)
-    return x.astype(np.float32)
+    """A float32 copy of a stored map (see :func:`copy_cast`)."""
+    out = np.empty(x.shape, np.float32)
+    copy_cast(x, out)
+    return out
+
+
+class _Scratch(threading.local):
+    """Per-thread buffers reused from chunk to chunk: fresh memory for every
+    chunk costs a page fault per 4 KiB, which is as much as decoding it."""
+
+    def __init__(self):
+        self.raw = bytearray()
+        self.chunks: dict[tuple, np.ndarray] = {}
+
+    def raw_view(self, size: int) -> memoryview:
+        if len(self.raw) < size:
+            self.raw = bytearray(size)
+        return memoryview(self.raw)[:size]
+
+    def chunk(self, shape: tuple, dtype: np.dtype) -> np.ndarray:
+        key = (shape, dtype.str)
+        buf = self.chunks.get(key)
+        if buf is None:
+            buf = self.chunks[key] = np.empty(shape, dtype)
+        return buf
+
+
+_SCRATCH = _Scratch()
 
 
 def compressors(dtype: str) -> list:
@@ -57,7 +111,7 @@ def compressors(dtype: str) -> list:
     return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
 
 
-def create_array(group: zarr.Group, name: str, **kwargs):
+def create_array(group: Any, name: str, **kwargs) -> Any:
     """An array of ``group`` as priorbake stores every array (``zarr.Group.create_array`` arguments).
 
     Every chunk carries a crc32c checksum (``compressors`` defaults to zstd +
@@ -69,7 +123,10 @@ def create_array(group: zarr.Group, name: str, **kwargs):
     return group.create_array(name, config={"write_empty_chunks": True}, **kwargs)
 
 
-def open_group(path: Path, mode: str, *, consolidated: bool | None = None) -> zarr.Group:
+def open_group(
+    path: Path, mode: Literal["r", "r+", "a", "w", "w-"], *, consolidated: bool | None = None
+) -> Any:
+    # Any: members of a zarr.Group are typed Array | Group, which every use here would narrow.
     try:
         return zarr.open_group(str(path), mode=mode, zarr_format=3, use_consolidated=consolidated)
     except FileNotFoundError:
@@ -114,7 +171,8 @@ class _DirectChunks:
         codecs = list(getattr(meta, "codecs", ()))
         store = array.store_path.store
         chunks = tuple(meta.chunk_grid.chunk_shape)
-        self.dtype = np.dtype(str(array.dtype)) if array.dtype.kind not in "TUO" else None
+        # None for string arrays, which go through zarr.
+        self.dtype: Any = np.dtype(str(array.dtype)) if array.dtype.kind not in "TUO" else None
         self.local = isinstance(store, LocalStore)
         # zarr's crc32c codec, when last, appends the checksum of every chunk's bytes.
         self.crc = bool(codecs) and isinstance(codecs[-1], Crc32cCodec)
@@ -135,7 +193,9 @@ class _DirectChunks:
         if self.supported:
             blosc_codec = inner[1]
             self.fill = meta.fill_value
-            self.nbytes = self.dtype.itemsize * int(np.prod(self.chunk_shape, dtype=np.int64))
+            self.nbytes = np.dtype(self.dtype).itemsize * int(
+                np.prod(self.chunk_shape, dtype=np.int64)
+            )
             self.codec = Blosc(
                 cname=blosc_codec.cname.value,
                 clevel=blosc_codec.clevel,
@@ -154,20 +214,23 @@ class _DirectChunks:
         )
 
     def verify(self, index: int, *, required: bool) -> memoryview | None:
-        """The chunk's bytes without their checksum, checked; None when absent and not required."""
+        """The chunk's bytes without their checksum, checked; None when absent and not required.
+
+        The bytes are this thread's scratch buffer: valid until its next call.
+        """
         try:
-            raw = self.path(index).read_bytes()
+            with open(self.path(index), "rb", buffering=0) as f:
+                raw = _SCRATCH.raw_view(os.fstat(f.fileno()).st_size)
+                raw = raw[: f.readinto(raw)]
         except FileNotFoundError:
             if required:
                 raise self.damaged(index, "is missing") from None
             return None
         if not self.crc:
-            return memoryview(raw)
-        if len(raw) < 4 or google_crc32c.value(memoryview(raw)[:-4]) != int.from_bytes(
-            raw[-4:], "little"
-        ):
+            return raw
+        if len(raw) < 4 or google_crc32c.value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
             raise self.damaged(index, "fails its crc32c checksum (corrupt or truncated)")
-        return memoryview(raw)[:-4]
+        return raw[:-4]
 
 
 class ChunkReader(_DirectChunks):
@@ -183,13 +246,51 @@ class ChunkReader(_DirectChunks):
         raw = self.verify(index, required=required)
         if raw is None:
             return np.full(self.chunk_shape, self.fill, dtype=self.dtype)
+        out = np.empty(self.chunk_shape, self.dtype)
+        self._decompress(index, raw, out)
+        return out
+
+    def _decompress(self, index: int, raw: memoryview, out: np.ndarray) -> None:
+        # Blosc's 16-byte header holds the decompressed size at bytes 4-8 (little endian).
+        if len(raw) < 16:
+            raise self.damaged(index, "does not decompress")
+        nbytes = int.from_bytes(raw[4:8], "little")
+        if nbytes != self.nbytes:
+            raise self.damaged(index, f"holds {nbytes} bytes, not {self.nbytes}")
         try:
-            data = blosc.decompress(raw)
+            blosc.decompress(raw, out)
         except Exception:
             raise self.damaged(index, "does not decompress") from None
-        if len(data) != self.nbytes:
-            raise self.damaged(index, f"holds {len(data)} bytes, not {self.nbytes}")
-        return np.frombuffer(data, dtype=self.dtype).reshape(self.chunk_shape)
+
+    def read_into(self, index: int, out: np.ndarray, *, required: bool = False) -> None:
+        """Decode view ``index``'s chunk into ``out``, cropped to ``out``'s shape.
+
+        Full-size chunks of the stored dtype decode straight into ``out``;
+        others into this thread's scratch chunk, then one cast copy (no other
+        array of the chunk's size is made). ``required`` as for :meth:`read`.
+
+        Args:
+            index: the view.
+            out: (h, w) or (h, w, C) array, h and w at most the chunk's, any
+                float dtype; written in place.
+        """
+        h, w = out.shape[:2]
+        if not self.supported:
+            np.copyto(out, np.asarray(self.array[index])[:h, :w], casting="unsafe")
+            return
+        shape = self.chunk_shape
+        if out.shape[2:] != shape[2:] or h > shape[0] or w > shape[1]:
+            raise ValueError(f"read_into: out has shape {out.shape}, chunks are {shape}")
+        raw = self.verify(index, required=required)
+        if raw is None:
+            out[...] = self.fill
+            return
+        if out.shape == shape and out.dtype == self.dtype and out.flags.c_contiguous:
+            self._decompress(index, raw, out)
+            return
+        chunk = _SCRATCH.chunk(shape, self.dtype)
+        self._decompress(index, raw, chunk)
+        copy_cast(chunk[:h, :w], out)
 
 
 def read_flags(array) -> np.ndarray:

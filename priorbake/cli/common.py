@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import errno
 import shutil
+from collections.abc import Iterator
 from contextlib import contextmanager
 
 import click
 from rich.console import Console
-from rich.progress import TextColumn
+from rich.progress import Task, TextColumn
+from rich.text import Text
 
 from priorbake.entry import INTERRUPTED, TERMINATED
 from priorbake.errors import InputError, PriorbakeError, RunFailed, Terminated
@@ -45,7 +47,7 @@ class Interrupted(click.ClickException):
 
     def __init__(self, message: str, exit_code: int = 130):
         super().__init__(message)
-        self.exit_code = exit_code
+        self.exit_code = exit_code  # type: ignore[misc]  # per instance: 130 or 143
 
 
 def interrupted(exc: KeyboardInterrupt) -> Interrupted:
@@ -69,12 +71,12 @@ def os_error_line(exc: OSError) -> str:
     """``<path>: <what>; <what to do>`` for an OSError (the views already written are kept)."""
     path = exc.filename if exc.filename is not None else "(unknown file)"
     what = exc.strerror or exc.__class__.__name__
-    hint = _OS_HINTS.get(exc.errno, "check the path, then rerun the same command to resume")
+    hint = _OS_HINTS.get(exc.errno or 0, "check the path, then rerun the same command to resume")
     return f"{path}: {what}; {hint} (the views already written are kept)"
 
 
 @contextmanager
-def user_errors():
+def user_errors() -> Iterator[None]:
     """Turn the library's errors into one ``Error: ...`` line and its exit code."""
     try:
         yield
@@ -99,10 +101,8 @@ def _views_per_second(task) -> str:
 class RateColumn(TextColumn):
     """Views per second of a rich progress task."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         super().__init__("")
 
-    def render(self, task):
-        from rich.text import Text
-
+    def render(self, task: Task) -> Text:
         return Text(_views_per_second(task))

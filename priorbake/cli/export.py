@@ -37,7 +37,8 @@ FORMAT_NAMES = ["cmgs", "nerfstudio", "npy", "ply"]
 @click.option(
     "--min-confidence",
     type=click.FloatRange(0.0, 1.0),
-    help="nerfstudio: depth below it is written as 0 [default: 0]; ply: pixels below it are left out [default: 0.5].",
+    help="nerfstudio: depth below it is written as 0 [default: 0]; ply: pixels below it are "
+    "left out [default: 0.5].",
 )
 @click.option(
     "--voxel-size",
@@ -45,8 +46,16 @@ FORMAT_NAMES = ["cmgs", "nerfstudio", "npy", "ply"]
     help="ply: average the points in voxels of this size (scene units).",
 )
 def export(
-    cache_path, prior_name, fmt, out_dir, overwrite, scene_root, split, min_confidence, voxel_size
-):
+    cache_path: str,
+    prior_name: str,
+    fmt: str,
+    out_dir: str | None,
+    overwrite: bool,
+    scene_root: str | None,
+    split: str | None,
+    min_confidence: float | None,
+    voxel_size: float | None,
+) -> None:
     """Write a cached prior in the layout another trainer reads."""
     from priorbake.export.registry import export_cache
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from priorbake.checks import as_K, require_float, require_shape
+from priorbake.checks import as_K, check_dtype, check_shape
 from priorbake.geometry.cameras import pixel_rays, separable_rays
 
 __all__ = ["normals_from_depth", "orient_normals"]
@@ -24,8 +24,8 @@ def orient_normals(normal: np.ndarray, K: np.ndarray) -> np.ndarray:
         (H, W, 3) same dtype as ``normal``; NaN stays NaN.
     """
     normal = np.asarray(normal)
-    require_shape("normal", normal, (None, None, 3))
-    require_float("normal", normal)
+    check_shape("normal", normal, "H W 3")
+    check_dtype("normal", normal, "floating")
     h, w = normal.shape[:2]
     axes = separable_rays(as_K(K), (w, h))
     if axes is None:
@@ -52,14 +52,17 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         (H, W, 3) float32 camera-frame unit normals.
     """
     depth = np.asarray(depth)
-    require_shape("depth", depth, (None, None))
-    require_float("depth", depth)
+    check_shape("depth", depth, "H W")
+    check_dtype("depth", depth, "floating")
     K = as_K(K)
     h, w = depth.shape
     out = np.full((h, w, 3), np.nan, dtype=np.float32)
     if h < 3 or w < 3:
         return out
     axes = separable_rays(K, (w, h))
+    if axes is not None and depth.dtype == np.float32:
+        _normals_separable(depth, K, axes, out)
+        return out
     # Depth that overflowed to inf (a disparity near 0 inverted in float32)
     # makes 0 * inf on the principal ray and inf - inf in the differences:
     # those pixels come out NaN, which is what they should be, without a warning.
@@ -69,7 +72,7 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
             X, Y = rays[..., 0] * depth, rays[..., 1] * depth
         else:
             # float32 maps stay float32: the normal of a float32 depth is no better in float64.
-            dt = np.float64 if depth.dtype == np.float64 else np.float32
+            dt = np.dtype(np.float64 if depth.dtype == np.float64 else np.float32)
             d = depth.astype(dt, copy=False)
             X = axes[0].astype(dt)[None, :] * d
             Y = axes[1].astype(dt)[:, None] * d
@@ -90,3 +93,49 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         out[1:-1, 1:-1, 1] = ny * sign
         out[1:-1, 1:-1, 2] = nz * sign
     return out
+
+
+def _normals_separable(depth: np.ndarray, K: np.ndarray, axes, out: np.ndarray) -> None:
+    """The same cross product for a float32 map and a K without skew, in closed form.
+
+    With rays (x_j, y_i, 1), x_j = (j + 0.5 - cx) / fx, the central differences
+    of the back-projected points reduce to those of the depth: with
+    gx = d[i, j+1] - d[i, j-1], sx = d[i, j+1] + d[i, j-1] (gy, sy along the
+    column), fx * fy times the cross product is
+    (-fx gx sy, -fy gy sx, sx sy - x_j n_x - y_i n_y), and its dot product with
+    the point is d sx sy. A third of the full-size temporaries of the general
+    path (a bake computes this for every view).
+    """
+    k = K / K[2, 2]
+    fx, fy = np.float32(k[0, 0]), np.float32(k[1, 1])
+    x = axes[0][1:-1].astype(np.float32)[None, :]
+    y = axes[1][1:-1].astype(np.float32)[:, None]
+    right, left = depth[1:-1, 2:], depth[1:-1, :-2]
+    down, up = depth[2:, 1:-1], depth[:-2, 1:-1]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        gx = right - left
+        sx = np.add(right, left)
+        gy = down - up
+        sy = np.add(down, up)
+        nx = np.multiply(gx, sy, out=gx)
+        nx *= -fx
+        ny = np.multiply(gy, sx, out=gy)
+        ny *= -fy
+        nz = np.multiply(sx, sy, out=sx)
+        facing = np.multiply(depth[1:-1, 1:-1], nz, out=sy)
+        nz -= x * nx
+        nz -= y * ny
+        length = nx * nx
+        length += ny * ny
+        length += nz * nz
+        np.sqrt(length, out=length)
+        # 1 / length facing the camera (n . p < 0), NaN where degenerate or the centre is NaN
+        bad = ~(length > 0)
+        bad |= ~np.isfinite(facing)
+        inv = np.divide(np.float32(1.0), length, out=length)
+        inv[bad] = np.nan
+        np.negative(inv, out=inv, where=facing > 0)
+        inner = out[1:-1, 1:-1]
+        np.multiply(nx, inv, out=inner[..., 0])
+        np.multiply(ny, inv, out=inner[..., 1])
+        np.multiply(nz, inv, out=inner[..., 2])

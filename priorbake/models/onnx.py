@@ -12,13 +12,20 @@ was expected and what the file has.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from priorbake.errors import InputError, ShapeError
+
+if TYPE_CHECKING:
+    import onnxruntime as ort
 
 __all__ = [
     "DEVICES",
@@ -55,7 +62,7 @@ _DEVICE_PROVIDERS = {
 # for with --device tensorrt, not by accident.
 _AUTO_ORDER = ["CUDAExecutionProvider", "CoreMLExecutionProvider", "DmlExecutionProvider", _CPU]
 
-_ORT_DTYPES = {
+_ORT_DTYPES: dict[str, np.dtype] = {
     "tensor(float)": np.dtype(np.float32),
     "tensor(float16)": np.dtype(np.float16),
     "tensor(double)": np.dtype(np.float64),
@@ -127,7 +134,7 @@ def installed_runtimes() -> list[tuple[str, str]]:
     return found
 
 
-def import_onnxruntime():
+def import_onnxruntime() -> ModuleType:
     """The ``onnxruntime`` module, or an :class:`InputError` that says how to install one."""
     try:
         import onnxruntime
@@ -196,7 +203,7 @@ class OnnxModel:
     def __init__(
         self,
         path: Path,
-        session,
+        session: ort.InferenceSession,
         *,
         device: str,
         requested: list[str],
@@ -280,20 +287,48 @@ def _tensor_info(arg) -> TensorInfo:
 # --------------------------------------------------------------------------- pre-load checks
 
 
+def _onnx_pb():
+    """onnx's generated protobuf classes (``ModelProto``, ``TensorProto``).
+
+    ``import onnx`` costs about a second here, nearly all of it the ml_dtypes
+    extension, which these checks never use; the generated module needs only
+    protobuf, so it is loaded on its own unless onnx is already imported. The
+    classes are the same ones ``import onnx`` gives later (protobuf keeps one
+    class per message name).
+    """
+    if "onnx" in sys.modules:
+        return sys.modules["onnx"]
+    cached = sys.modules.get("_priorbake_onnx_pb2")
+    if cached is not None:
+        return cached
+    spec = importlib.util.find_spec("onnx")
+    file = Path(spec.origin).parent / "onnx_ml_pb2.py" if spec and spec.origin else None
+    if file is None or not file.is_file():
+        import onnx
+
+        return onnx
+    module_spec = importlib.util.spec_from_file_location("_priorbake_onnx_pb2", file)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    sys.modules["_priorbake_onnx_pb2"] = module
+    return module
+
+
 def _load_proto(path: Path):
     """Parse the graph without its external data; InputError if it is not ONNX."""
-    import onnx
     from google.protobuf.message import DecodeError
 
     try:
-        proto = onnx.load(str(path), load_external_data=False)
+        proto = _onnx_pb().ModelProto()
+        proto.ParseFromString(path.read_bytes())
     except DecodeError as exc:
         raise InputError(
             f"{path} is not an ONNX model: {exc}; pass the .onnx file with --weights"
         ) from None
     except Exception as exc:  # noqa: BLE001 - anything the parser refuses is "not ONNX" to the user
         raise InputError(
-            f"{path} is not an ONNX model: {type(exc).__name__}: {exc}; pass the .onnx file with --weights"
+            f"{path} is not an ONNX model: {type(exc).__name__}: {exc}; pass the .onnx file with "
+            "--weights"
         ) from None
     if proto.ir_version <= 0 or not proto.HasField("graph") or not proto.graph.node:
         raise InputError(
@@ -317,11 +352,10 @@ def _iter_tensors(graph):
 
 def _external_refs(proto) -> dict[str, int]:
     """External-data location -> the bytes the model needs from it (max offset + length)."""
-    import onnx
-
+    external = _onnx_pb().TensorProto.EXTERNAL
     refs: dict[str, int] = {}
     for tensor in _iter_tensors(proto.graph):
-        if tensor.data_location != onnx.TensorProto.EXTERNAL:
+        if tensor.data_location != external:
             continue
         entries = {e.key: e.value for e in tensor.external_data}
         location = entries.get("location")
@@ -354,7 +388,8 @@ def _check_external(path: Path, refs: dict[str, int]) -> list[Path]:
 def _check_exists(path: Path) -> None:
     if not path.is_file():
         raise InputError(
-            f"weights not found: {path}; put the ONNX file there or pass --weights (see `priorbake models --guide`)"
+            f"weights not found: {path}; put the ONNX file there or pass --weights (see "
+            "`priorbake models --guide`)"
         )
 
 
@@ -505,7 +540,8 @@ def check_contract(
                 bad.append(f"dtype {np.dtype(info.dtype).name}")
             if bad:
                 problems.append(
-                    f"{side} {spec.role}: expected {spec.describe()}; {name} has {' and '.join(bad)}"
+                    f"{side} {spec.role}: expected {spec.describe()}; {name} has "
+                    f"{' and '.join(bad)}"
                 )
                 continue
             found[spec.role] = name

@@ -24,7 +24,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from priorbake.errors import ShapeError
+from priorbake.checks import as_size, check_array
+from priorbake.errors import InputError, ShapeError
 
 __all__ = [
     "InputPlan",
@@ -53,8 +54,9 @@ class InputPolicy:
     layout: str = "nchw"
     channels: str = "rgb"
     value_range: tuple[float, float] = (0.0, 1.0)
-    mean: tuple[float, float, float] | None = None
-    std: tuple[float, float, float] | None = None
+    #: Per-channel (R, G, B) normalisation, applied after value_range.
+    mean: tuple[float, ...] | None = None
+    std: tuple[float, ...] | None = None
     mode: str = "resize"
     width: int | None = None
     height: int | None = None
@@ -118,9 +120,7 @@ def plan_input(policy: InputPolicy, onnx_hw: tuple, view_size: tuple[int, int]) 
         onnx_hw: (H, W) of the ONNX input, int where static, else str/None.
         view_size: (w, h) of the view's image.
     """
-    w, h = int(view_size[0]), int(view_size[1])
-    if w < 1 or h < 1:
-        raise ShapeError(f"view size must be positive, got {w}x{h}")
+    w, h = as_size("view_size", view_size)
     hs, ws = _static(onnx_hw[0]), _static(onnx_hw[1])
     m = policy.multiple_of
     fixed = None
@@ -141,8 +141,10 @@ def plan_input(policy: InputPolicy, onnx_hw: tuple, view_size: tuple[int, int]) 
         s = hs / h
     elif policy.long_side is not None:
         s = policy.long_side / max(w, h)
-    else:
+    elif policy.short_side is not None:
         s = policy.short_side / min(w, h)
+    else:
+        raise InputError("input policy: give width and height, long_side or short_side")
     if policy.mode == "resize":
         nw = ws or _round_to(w * s, m)
         nh = hs or _round_to(h * s, m)
@@ -166,11 +168,7 @@ def make_tensor(rgb: np.ndarray, policy: InputPolicy, plan: InputPlan) -> np.nda
         (1, 3, h, w) float32 for ``nchw`` (``(1, h, w, 3)`` for ``nhwc``) at
         ``plan.net_size``.
     """
-    rgb = np.asarray(rgb)
-    if rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ShapeError(f"rgb: expected (H, W, 3), got {rgb.shape}")
-    if rgb.dtype.kind != "f":
-        raise ShapeError(f"rgb: expected float32 in [0, 1], got {rgb.dtype}")
+    rgb = check_array("rgb", rgb, "H W 3", "floating")
     rgb = rgb.astype(np.float32, copy=False)
     nw, nh = plan.net_size
     x0, y0, cw, ch = plan.content
@@ -180,16 +178,28 @@ def make_tensor(rgb: np.ndarray, policy: InputPolicy, plan: InputPlan) -> np.nda
         canvas = np.full((nh, nw, 3), policy.pad_value, np.float32)
         canvas[y0 : y0 + ch, x0 : x0 + cw] = rgb
         rgb = canvas
+    lo, hi = policy.value_range
+    if policy.layout == "nchw":
+        # Channel by channel into the tensor: the same float32 operations as the
+        # (H, W, 3) expression below, without its full-size temporaries.
+        out = np.empty((1, 3, rgb.shape[0], rgb.shape[1]), np.float32)
+        for c, source in enumerate((2, 1, 0) if policy.channels == "bgr" else (0, 1, 2)):
+            plane = out[0, c]
+            if (lo, hi) != (0.0, 1.0):
+                np.multiply(rgb[..., source], np.float32(hi - lo), out=plane)
+                plane += np.float32(lo)
+            else:
+                np.copyto(plane, rgb[..., source])
+            if policy.mean is not None:
+                plane -= np.float32(policy.mean[c])
+                plane /= np.float32(policy.std[c])
+        return out
     if policy.channels == "bgr":
         rgb = rgb[..., ::-1]
-    lo, hi = policy.value_range
     x = rgb * np.float32(hi - lo) + np.float32(lo) if (lo, hi) != (0.0, 1.0) else rgb
     if policy.mean is not None:
         x = (x - np.asarray(policy.mean, np.float32)) / np.asarray(policy.std, np.float32)
-    x = np.ascontiguousarray(x, dtype=np.float32)
-    if policy.layout == "nchw":
-        return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
-    return x[None]
+    return np.ascontiguousarray(x, dtype=np.float32)[None]
 
 
 def take_map(arr: np.ndarray, name: str) -> np.ndarray:

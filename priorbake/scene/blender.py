@@ -17,10 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from priorbake.errors import InputError, ShapeError
-from priorbake.scene.colmap import IMAGE_EXTENSIONS, natural_key
-from priorbake.scene.images import image_has_alpha, read_image_size
-from priorbake.scene.types import Scene, View
+from priorbake.checks import check_shape
+from priorbake.errors import InputError
+from priorbake.scene.images import read_image_size
+from priorbake.scene.loading import IMAGE_EXTENSIONS, build_scene, image_view
+from priorbake.scene.types import Scene
 
 __all__ = ["blender_cam_from_world", "blender_intrinsics", "load_blender", "transforms_path"]
 
@@ -40,8 +41,7 @@ def blender_cam_from_world(transform_matrix: np.ndarray) -> np.ndarray:
         (3, 4) float64 ``[R|t]``.
     """
     m = np.asarray(transform_matrix, dtype=np.float64)
-    if m.shape not in ((4, 4), (3, 4)):
-        raise ShapeError(f"transform_matrix: expected shape (4, 4) or (3, 4), got {m.shape}")
+    check_shape("transform_matrix", m, "4 4 | 3 4")
     world_from_cam = np.eye(4)
     world_from_cam[:3, :] = m[:3, :]
     world_from_cam = world_from_cam @ _GL_TO_CV
@@ -82,13 +82,15 @@ def blender_intrinsics(meta: dict, frame: dict, size: tuple[int, int], source: P
     if fl_x is None and angle_x is not None:
         if not 0 < angle_x < math.pi:
             raise InputError(
-                f"{source}: camera_angle_x={angle_x} is not an angle in (0, pi) radians; fix the file"
+                f"{source}: camera_angle_x={angle_x} is not an angle in (0, pi) radians; fix the "
+                "file"
             )
         fl_x = 0.5 * w / math.tan(0.5 * angle_x)
     if fl_y is None and angle_y is not None:
         if not 0 < angle_y < math.pi:
             raise InputError(
-                f"{source}: camera_angle_y={angle_y} is not an angle in (0, pi) radians; fix the file"
+                f"{source}: camera_angle_y={angle_y} is not an angle in (0, pi) radians; fix the "
+                "file"
             )
         fl_y = 0.5 * h / math.tan(0.5 * angle_y)
     if fl_x is None and fl_y is None:
@@ -144,7 +146,8 @@ def load_blender(
         found = sorted(p.name for p in root.glob("transforms_*.json"))
         hint = f"splits here: {', '.join(found)}" if found else "no transforms_*.json here"
         raise InputError(
-            f"{source}: transforms file for split '{split}' not found ({hint}); pass --split or fix --scene"
+            f"{source}: transforms file for split '{split}' not found ({hint}); pass --split or "
+            "fix --scene"
         )
     try:
         meta = json.loads(source.read_text(encoding="utf-8"))
@@ -168,11 +171,13 @@ def load_blender(
             c2w = np.asarray(frame["transform_matrix"], dtype=np.float64)
         except (TypeError, ValueError):
             raise InputError(
-                f"{source}: frame {index} has a transform_matrix that is not a 4x4 matrix; fix the file"
+                f"{source}: frame {index} has a transform_matrix that is not a 4x4 matrix; fix "
+                "the file"
             ) from None
         if c2w.shape not in ((4, 4), (3, 4)) or not np.all(np.isfinite(c2w)):
             raise InputError(
-                f"{source}: frame {index} has a transform_matrix that is not a finite 4x4 matrix; fix the file"
+                f"{source}: frame {index} has a transform_matrix that is not a finite 4x4 matrix; "
+                "fix the file"
             )
         image_path = _frame_image(root, str(frame["file_path"]), source)
         if "w" in meta and "h" in meta and "w" not in frame:
@@ -186,27 +191,22 @@ def load_blender(
         except ValueError:  # an absolute file_path outside the scene
             name = image_path.name
         views.append(
-            View(
-                name=name,
-                image_path=image_path.resolve(),
-                size=size,
-                K=blender_intrinsics(meta, frame, size, source),
-                cam_from_world=blender_cam_from_world(c2w),
-                alpha_mask=image_has_alpha(image_path),
+            image_view(
+                name,
+                image_path,
+                size,
+                blender_intrinsics(meta, frame, size, source),
+                blender_cam_from_world(c2w),
             )
         )
-    views.sort(key=lambda v: natural_key(v.name))
-    names = [v.name for v in views]
-    if len(set(names)) != len(names):
-        raise InputError(
-            f"{source}: the same image appears in several frames; remove the duplicates"
-        )
-    return Scene(
-        id=scene_id,
+    return build_scene(
+        views,
+        scene_id=scene_id,
         layout=layout,
-        root=root.resolve(),
-        image_dir=root.resolve(),
-        views=views,
+        root=root,
+        image_dir=root,
+        source=source,
+        entries="frames",
         split=split,
         extras={"transforms": str(source)},
     )

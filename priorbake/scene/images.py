@@ -18,6 +18,7 @@ import numpy as np
 import simplejpeg
 
 from priorbake.errors import InputError
+from priorbake.scene.types import View
 
 __all__ = [
     "LoadedImage",
@@ -28,6 +29,7 @@ __all__ = [
     "read_image_size",
 ]
 
+_CVT_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32))
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 # JPEG start-of-frame markers carry the size; C4 (DHT), C8 (JPG) and CC (DAC) are not frames.
@@ -129,26 +131,33 @@ def decode_image(path: str | Path) -> np.ndarray:
             image = image[:, :, 0]
         elif image.shape[2] == 2:  # grey + alpha
             image = np.concatenate([image[:, :, :1]] * 3 + [image[:, :, 1:]], axis=2)
+        elif image.shape[2] in (3, 4) and image.dtype in _CVT_DTYPES:
+            # one vectorised pass instead of a reversed view and its copy
+            code = cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGBA
+            image = cv2.cvtColor(image, code)
         elif image.shape[2] == 3:
             image = image[:, :, ::-1]
         elif image.shape[2] == 4:
             image = image[:, :, [2, 1, 0, 3]]
         else:
             raise InputError(
-                f"{path}: unsupported image with {image.shape[2]} channels; convert it to RGB or RGBA"
+                f"{path}: unsupported image with {image.shape[2]} channels; convert it to RGB or "
+                "RGBA"
             )
     return np.ascontiguousarray(image)
 
 
 def _to_unit_float(image: np.ndarray, path: Path) -> np.ndarray:
+    # One pass, no float32 temporary: the same division as astype, then /.
     if image.dtype == np.uint8:
-        return image.astype(np.float32) / np.float32(255.0)
+        return np.divide(image, np.float32(255.0), dtype=np.float32)
     if image.dtype == np.uint16:
-        return image.astype(np.float32) / np.float32(65535.0)
+        return np.divide(image, np.float32(65535.0), dtype=np.float32)
     if image.dtype in (np.float32, np.float64):
         return np.clip(np.nan_to_num(image.astype(np.float32), nan=0.0), 0.0, 1.0)
     raise InputError(
-        f"{path}: unsupported image sample type {image.dtype}; convert it to 8- or 16-bit PNG or JPEG"
+        f"{path}: unsupported image sample type {image.dtype}; convert it to 8- or 16-bit PNG or "
+        "JPEG"
     )
 
 
@@ -183,7 +192,7 @@ def load_mask(path: str | Path, size: tuple[int, int]) -> np.ndarray:
     return mask
 
 
-def load_image(view) -> LoadedImage:
+def load_image(view: View) -> LoadedImage:
     """Decode a view's image to RGB in [0, 1] with its mask.
 
     An alpha channel is composited on white; when ``view.alpha_mask`` it also
