@@ -42,7 +42,7 @@ from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel
 from priorbake.scene.images import LoadedImage, load_image
 from priorbake.scene.types import Scene, View
 
-__all__ = ["MIN_MAP_SIDE", "BakeSummary", "bake", "prior_attrs", "scale_scene"]
+__all__ = ["MIN_MAP_SIDE", "BakeSummary", "bake", "bake_passes", "prior_attrs", "scale_scene"]
 
 #: The shortest side, in pixels, that a --scale may leave a view's maps.
 MIN_MAP_SIDE = 16
@@ -669,3 +669,43 @@ def _window_attrs(seams: _ContextCheck, names: list[str]) -> dict:
             "max": float(values.max()) if values.size else None,
         },
     }
+
+
+def bake_passes(
+    original: Scene,
+    scene: Scene,
+    model: PriorModel,
+    prior,
+    todo: list[tuple[Batch, list[int]]],
+    summary: BakeSummary,
+    *,
+    prefetch: int = 1,
+    progress: Callable[[int], None] | None = None,
+) -> None:
+    """Run some passes and write their views through ``prior``, as :func:`bake` does.
+
+    For work units (:mod:`priorbake.distributed`): ``prior`` is anything with
+    :class:`PriorWriter`'s ``write_view`` and ``mark_failed``; nothing else of
+    the store is touched, so several processes may run passes of one prior at
+    once. ``todo`` holds (pass, views of it to write). ``summary`` gains the
+    written count, failures, alignment methods and time in the model; each
+    view's state (alignment method, normals' source, image digest) goes to
+    ``prior.write_view``.
+    """
+    writer = _Writer(scene, model, prior, summary, progress)
+    # Only the views written here are hashed (a unit of a 50,000-view scene reads its own images).
+    mine = sorted({i for _, write in todo for i in write})
+    writer.image_digests = np.zeros((len(scene.views), 32), dtype=np.uint8)
+    if mine:
+        writer.image_digests[mine] = image_digests(
+            replace(original, views=[original.views[i] for i in mine])
+        )
+    writer.start()
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="priorbake-decode") as pool:
+        try:
+            _run_passes(original, scene, model, todo, writer, summary, prefetch, pool, {})
+        finally:
+            writer.inbox.put(None)
+            writer.join()
+    if writer.error is not None:
+        raise writer.error
