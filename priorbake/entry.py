@@ -48,11 +48,12 @@ def interrupt_cause(exc: BaseException) -> KeyboardInterrupt | None:
     """The Ctrl-C or SIGTERM behind an exception (an extension module whose
     initialisation is interrupted raises ImportError from it), or None."""
     seen = set()
-    while exc is not None and id(exc) not in seen:
-        if isinstance(exc, KeyboardInterrupt):
-            return exc
-        seen.add(id(exc))
-        exc = exc.__cause__ or exc.__context__
+    current: BaseException | None = exc
+    while current is not None and id(current) not in seen:
+        if isinstance(current, KeyboardInterrupt):
+            return current
+        seen.add(id(current))
+        current = current.__cause__ or current.__context__
     return None
 
 
@@ -69,7 +70,8 @@ def main() -> None:
     except KeyboardInterrupt as exc:
         interrupt_exit(exc)
     except ImportError as exc:
-        if interrupt_cause(exc) is None:
+        cause = interrupt_cause(exc)
+        if cause is None:
             raise
-        interrupt_exit(interrupt_cause(exc))
+        interrupt_exit(cause)
     cli()

@@ -241,11 +241,12 @@ class _ContextCheck:
         self.thumbs[i] = None if depth is None else _thumbnail(depth)
         pending = np.array(self.pending.read(i))
         waiting = [s for s in range(len(self.slots[i])) if np.isfinite(pending[s]).any()]
-        if self.thumbs[i] is None or not waiting:
+        own = self.thumbs[i]
+        if own is None or not waiting:
             return
-        h, w = self.thumbs[i].shape
+        h, w = own.shape
         for s in waiting:
-            self._record(i, s, _relative_difference(pending[s, :h, :w], self.thumbs[i]))
+            self._record(i, s, _relative_difference(pending[s, :h, :w], own))
         self.pending.clear(i)
 
     def context(self, i: int, batch: Batch, depth: np.ndarray) -> None:
@@ -279,7 +280,7 @@ class _Writer(threading.Thread):
         # holds a whole pass's outputs.
         self.inbox: queue.Queue = queue.Queue(maxsize=1)
         self.error: BaseException | None = None
-        self.image_digests: np.ndarray | None = None
+        self.image_digests: np.ndarray = np.zeros((len(scene.views), 32), np.uint8)
         self.seams: _ContextCheck | None = None
 
     def run(self) -> None:
@@ -360,6 +361,8 @@ class _Writer(threading.Thread):
             self._check_context(planned, batch, result, masks, offered)
 
     def _check_context(self, planned, batch, result, masks, offered) -> None:
+        seams = self.seams
+        assert seams is not None
         for j in batch.run:
             pred = result.predictions.get(j)
             if j in planned.write or pred is None or pred.depth_model is None:
@@ -375,7 +378,7 @@ class _Writer(threading.Thread):
                 offered,
             )
             if alignment.aligned:
-                self.seams.context(j, planned, np.asarray(depth, np.float32))
+                seams.context(j, planned, np.asarray(depth, np.float32))
 
 
 def bake(

@@ -79,14 +79,15 @@ def damaged_views(
     for reader, required in maps + state:
         if not (reader.local and reader.per_view):
             continue
-        for i in np.flatnonzero(done):
+        for view in np.flatnonzero(done):
+            i = int(view)
             try:
                 if decode and reader.supported:
-                    reader.read(int(i), required=required)
+                    reader.read(i, required=required)
                 else:
-                    reader.verify(int(i), required=required)
+                    reader.verify(i, required=required)
             except DamagedChunkError as exc:
-                damaged.setdefault(int(i), []).append(str(exc))
+                damaged.setdefault(i, []).append(str(exc))
     return damaged
 
 
@@ -108,8 +109,8 @@ def complete_done_views(group) -> int:
         writer = ChunkWriter(group[key])
         if not writer.supported:
             continue
-        for i in np.flatnonzero(done):
-            if not writer.path(int(i)).exists():
-                writer.write(int(i), np.full(writer.chunk_shape, writer.fill, writer.dtype))
-                written += 1
+        for view in np.flatnonzero(done):
+            if not writer.path(int(view)).exists():
+                writer.write(int(view), np.full(writer.chunk_shape, writer.fill, writer.dtype))
+                written = written + 1
     return written

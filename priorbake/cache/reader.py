@@ -444,7 +444,7 @@ class PriorView:
             index=self.index,
             name=self.name,
             size=size,
-            K=scale_intrinsics(self.K, self.size, size),
+            K=scale_intrinsics(self.K, (int(self.size[0]), int(self.size[1])), size),
             cam_from_world=self.cam_from_world,
             alignment=self.alignment,
             done=self.done,

@@ -7,6 +7,7 @@ import sys
 import threading
 import warnings
 from pathlib import Path
+from typing import Any, Literal
 
 import cv2
 import google_crc32c
@@ -111,7 +112,7 @@ def compressors(dtype: str) -> list:
     return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
 
 
-def create_array(group: zarr.Group, name: str, **kwargs):
+def create_array(group: Any, name: str, **kwargs) -> Any:
     """An array of ``group`` as priorbake stores every array (``zarr.Group.create_array`` arguments).
 
     Every chunk carries a crc32c checksum (``compressors`` defaults to zstd +
@@ -123,7 +124,10 @@ def create_array(group: zarr.Group, name: str, **kwargs):
     return group.create_array(name, config={"write_empty_chunks": True}, **kwargs)
 
 
-def open_group(path: Path, mode: str, *, consolidated: bool | None = None) -> zarr.Group:
+def open_group(
+    path: Path, mode: Literal["r", "r+", "a", "w", "w-"], *, consolidated: bool | None = None
+) -> Any:
+    # Any: members of a zarr.Group are typed Array | Group, which every use here would narrow.
     try:
         store = zarr_store(path, read_only=mode == "r")
         return zarr.open_group(store, mode=mode, zarr_format=3, use_consolidated=consolidated)
@@ -169,7 +173,8 @@ class _DirectChunks:
         codecs = list(getattr(meta, "codecs", ()))
         store = array.store_path.store
         chunks = tuple(meta.chunk_grid.chunk_shape)
-        self.dtype = np.dtype(str(array.dtype)) if array.dtype.kind not in "TUO" else None
+        # None for string arrays, which go through zarr.
+        self.dtype: Any = np.dtype(str(array.dtype)) if array.dtype.kind not in "TUO" else None
         self.local = isinstance(store, LocalStore)
         # zarr's crc32c codec, when last, appends the checksum of every chunk's bytes.
         self.crc = bool(codecs) and isinstance(codecs[-1], Crc32cCodec)
@@ -190,7 +195,9 @@ class _DirectChunks:
         if self.supported:
             blosc_codec = inner[1]
             self.fill = meta.fill_value
-            self.nbytes = self.dtype.itemsize * int(np.prod(self.chunk_shape, dtype=np.int64))
+            self.nbytes = np.dtype(self.dtype).itemsize * int(
+                np.prod(self.chunk_shape, dtype=np.int64)
+            )
             self.codec = Blosc(
                 cname=blosc_codec.cname.value,
                 clevel=blosc_codec.clevel,

@@ -25,6 +25,7 @@ import os
 import shutil
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -64,7 +65,7 @@ STAGING = ".staging"
 #: ``state/failure_code`` of a view: why it is not done.
 FAILURE_CODES = {"none": 0, "prediction": 1, "image": 2, "damaged": 3, "input_changed": 4}
 #: dtype and fill value of the per-view state arrays priorbake itself writes.
-_STATE = {
+_STATE: dict[str, tuple[Any, Any]] = {
     "method": (str, ""),
     "normal_source": (str, ""),
     "failure": (str, ""),
@@ -103,6 +104,8 @@ def create_prior_arrays(
     """
     n = len(sizes)
     width, height = int(sizes[:, 0].max()), int(sizes[:, 1].max())
+    shape: tuple[int, ...]
+    chunks: tuple[int, ...]
     for array in arrays:
         dtype = ARRAY_DTYPES[array]
         if array == "normal":
@@ -117,9 +120,10 @@ def create_prior_arrays(
                      fill_value=_fill(dtype), compressors=compressors(dtype), overwrite=overwrite)  # fmt: skip
     state = group.require_group("state")
     for key in ("failure", "failure_code"):  # present from the start, as in any rerun
-        dtype, fill = _STATE[key]
-        create_array(state, key, shape=(n,), dtype=dtype, chunks=(1,), fill_value=fill,
-                     compressors=None if dtype is str else compressors(dtype), overwrite=overwrite)  # fmt: skip
+        state_dtype, fill = _STATE[key]
+        create_array(state, key, shape=(n,), dtype=state_dtype, chunks=(1,), fill_value=fill,
+                     compressors=None if state_dtype is str else compressors(state_dtype),
+                     overwrite=overwrite)  # fmt: skip
 
 
 def _now() -> str:
@@ -271,7 +275,8 @@ class CacheWriter:
         self.extra_scene_attrs = dict(scene_attrs or {})
         self.lock = StoreLock(self.path)
         self.notes: list[str] = []
-        self.group = None
+        self.group: Any = None
+        self.root_attrs: dict = {}
         self._writing = False
 
     @classmethod
@@ -305,7 +310,7 @@ class CacheWriter:
         self.lock.release()
 
     def _scene_attrs(self) -> dict:
-        scene = self.scene
+        scene = self._scene
         return {
             "id": scene.id,
             "layout": scene.layout,
@@ -321,7 +326,7 @@ class CacheWriter:
 
     def _create(self, *, replace: bool) -> None:
         """Build the store in staging, then move it in with the root ``zarr.json`` last."""
-        scene = self.scene
+        scene = self._scene
         if not scene.views:
             raise InputError(f"scene {scene.id}: no views to write")
         staging = self.path / STAGING / "store"
@@ -345,8 +350,14 @@ class CacheWriter:
         self.group = open_group(self.path, "r+", consolidated=False)
         self._writing = True
 
+    @property
+    def _scene(self) -> Scene:
+        if self.scene is None:
+            raise InputError(f"{self.path}: no scene to write (the store was opened to update it)")
+        return self.scene
+
     def _write_cameras(self, cams) -> None:
-        scene = self.scene
+        scene = self._scene
         cams.attrs["names"] = [v.name for v in scene.views]
         sizes = np.array([v.size for v in scene.views], dtype=np.int32)
         K = np.stack([np.asarray(v.K, dtype=np.float64) for v in scene.views])
@@ -399,8 +410,8 @@ class CacheWriter:
         names = list(self.group["cameras"].attrs["names"])
         mine = self._scene_attrs()
         problem = None
-        if names != [v.name for v in self.scene.views]:
-            problem = f"its {len(names)} views are not this scene's {len(self.scene.views)} views"
+        if names != [v.name for v in self._scene.views]:
+            problem = f"its {len(names)} views are not this scene's {len(self._scene.views)} views"
         elif float(stored["scale"]) != self.scale:
             problem = (
                 f"it stores maps at --scale {stored['scale']}, not {self.scale}, and the cameras "

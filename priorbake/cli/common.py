@@ -47,7 +47,7 @@ class Interrupted(click.ClickException):
 
     def __init__(self, message: str, exit_code: int = 130):
         super().__init__(message)
-        self.exit_code = exit_code
+        self.exit_code = exit_code  # type: ignore[misc]  # per instance: 130 or 143
 
 
 def interrupted(exc: KeyboardInterrupt) -> Interrupted:
