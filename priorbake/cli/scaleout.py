@@ -192,7 +192,7 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
             raise Interrupted(
                 "interrupted; the units written so far are kept: rerun the same command to resume"
             ) from None
-    from priorbake.distributed.worker import finish_done
+    from priorbake.distributed.local import finish_done
 
     finished = finish_done(mine, always=shard is None)
     written = sum(r.written for r in results)
@@ -223,7 +223,7 @@ def print_store_table(cache_dir: str, prior: str | None, *, finish: bool = False
 
     from priorbake.cache.reader import open_cache
     from priorbake.cache.remote import list_stores
-    from priorbake.distributed.worker import finish
+    from priorbake.distributed.worker import finish as finish_store
 
     stores = list_stores(cache_dir)
     table = Table(title=f"{len(stores)} stores under {cache_dir}", box=None)
@@ -239,7 +239,7 @@ def print_store_table(cache_dir: str, prior: str | None, *, finish: bool = False
                 complete = False
                 continue
             if finish:
-                finish(location, name)
+                finish_store(location, name)
                 cache = open_cache(location)
             group = cache.prior(name)
             done = int(group.done.sum())

@@ -36,9 +36,9 @@ def status(cache_path, prior_name, finish, cache_dir):
         if cache_path is None or prior_name is None:
             raise click.UsageError("pass CACHE_PATH and --prior NAME, or --cache-dir DIR")
         if finish:
-            from priorbake.distributed.worker import finish
+            from priorbake.distributed.worker import finish as finish_store
 
-            finish(cache_path, prior_name)
+            finish_store(cache_path, prior_name)
         cache = open_cache(cache_path)
         if prior_name not in cache.priors:
             out.print(f"{prior_name}: absent")
