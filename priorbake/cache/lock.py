@@ -21,6 +21,7 @@ import socket
 import time
 from pathlib import Path
 
+from priorbake.cache.remote import Location
 from priorbake.errors import CacheLockedError, InputError
 
 __all__ = ["LOCK_NAME", "StoreLock", "lock_holder"]
@@ -31,7 +32,7 @@ LOCK_NAME = "priorbake.lock"
 _UNSUPPORTED = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOSYS, errno.EINVAL}
 
 
-def lock_holder(store: Path) -> str | None:
+def lock_holder(store: Location) -> str | None:
     """``pid N on HOST`` from a store's lock file, or None when there is none to read."""
     try:
         info = json.loads((Path(store) / LOCK_NAME).read_text())

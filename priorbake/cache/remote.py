@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TypeAlias
 
 from priorbake.errors import InputError
 
 __all__ = [
+    "Location",
     "exists",
     "is_remote",
     "join",
@@ -27,26 +29,29 @@ __all__ = [
     "zarr_store",
 ]
 
+#: A store or file location: a local path, or a URL of object storage (``s3://...``).
+Location: TypeAlias = str | Path
 
-def is_remote(location: str | Path) -> bool:
+
+def is_remote(location: Location) -> bool:
     """Whether ``location`` is a URL (``s3://...``) rather than a local path."""
     return isinstance(location, str) and "://" in location and not location.startswith("file://")
 
 
-def join(location: str | Path, *parts: str) -> str | Path:
+def join(location: Location, *parts: str) -> Location:
     if is_remote(location):
         return "/".join([str(location).rstrip("/"), *parts])
     return Path(location).joinpath(*parts)
 
 
-def store_location(cache_dir: str | Path, scene_id: str, split: str | None = None) -> str:
+def store_location(cache_dir: Location, scene_id: str, split: str | None = None) -> str:
     """``<cache-dir>/<dataset>/<scene>.zarr`` for a local folder or a URL (as a string)."""
     from priorbake.cache.layout import store_path
 
     if not is_remote(str(cache_dir)):
         return str(store_path(cache_dir, scene_id, split))
     local = store_path("", scene_id, split)
-    return join(str(cache_dir), *local.parts)
+    return str(join(str(cache_dir), *local.parts))
 
 
 def _storage_options() -> dict:
@@ -67,7 +72,7 @@ def _filesystem(location: str):
     return fs, path
 
 
-def zarr_store(location: str | Path, *, read_only: bool = False):
+def zarr_store(location: Location, *, read_only: bool = False):
     """What ``zarr.open_group`` takes: the path of a local store, an FsspecStore of a URL."""
     if not is_remote(location):
         return str(location)
@@ -84,7 +89,7 @@ def zarr_store(location: str | Path, *, read_only: bool = False):
         ) from None
 
 
-def write_text(location: str | Path, text: str) -> None:
+def write_text(location: Location, text: str) -> None:
     """Write a small file whole: renamed into place locally, one PUT remotely."""
     if is_remote(location):
         fs, path = _filesystem(str(location))
@@ -97,7 +102,7 @@ def write_text(location: str | Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def read_text(location: str | Path) -> str | None:
+def read_text(location: Location) -> str | None:
     """A small file's text, or None when it does not exist."""
     if is_remote(location):
         fs, path = _filesystem(str(location))
@@ -111,7 +116,7 @@ def read_text(location: str | Path) -> str | None:
         return None
 
 
-def list_names(location: str | Path, suffix: str) -> list[str]:
+def list_names(location: Location, suffix: str) -> list[str]:
     """Sorted names of the files directly in folder ``location`` that end with ``suffix``."""
     if is_remote(location):
         fs, path = _filesystem(str(location))
@@ -126,14 +131,14 @@ def list_names(location: str | Path, suffix: str) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.name.endswith(suffix))
 
 
-def exists(location: str | Path) -> bool:
+def exists(location: Location) -> bool:
     if is_remote(location):
         fs, path = _filesystem(str(location))
         return bool(fs.exists(path))
     return Path(location).exists()
 
 
-def list_stores(cache_dir: str | Path) -> list[str | Path]:
+def list_stores(cache_dir: Location) -> list[Location]:
     """Every ``<dataset>/<scene>.zarr`` store under a cache folder or URL, sorted."""
     if is_remote(cache_dir):
         fs, path = _filesystem(str(cache_dir))

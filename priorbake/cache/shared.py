@@ -30,6 +30,7 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -107,12 +108,12 @@ def _made(priors, name: str) -> bool:
 class _StoreInfo:
     """What :class:`PriorWriter` needs of its store."""
 
-    def __init__(self, location, group):
+    def __init__(self, location: remote.Location, group: Any):
         self.path = location if remote.is_remote(location) else Path(location)
         self.group = group
-        self.names = list(group["cameras"].attrs["names"])
+        self.names: list[str] = list(group["cameras"].attrs["names"])
         self.sizes = np.asarray(group["cameras/sizes"][...])
-        self.root_attrs = dict(group.attrs.get("priorbake", {}))
+        self.root_attrs: dict = dict(group.attrs.get("priorbake", {}))
 
     def begin_write(self) -> None:
         """Units stamp nothing shared (the finishing step stamps ``updated``)."""
@@ -156,6 +157,12 @@ class SharedStore:
                     f"unit to create {what}; run that unit (or the whole bake) first"
                 )
             time.sleep(1.0)
+
+    def _opened(self) -> _StoreInfo:
+        """The open store's information (:meth:`open` reads it)."""
+        if self.info is None:
+            raise RuntimeError(f"{self.location}: the shared store is not open; call open() first")
+        return self.info
 
     def _scene_attrs(self) -> dict:
         scene = self.scene
@@ -235,9 +242,12 @@ class SharedStore:
 
     def _check_same_scene(self, attrs: dict) -> None:
         stored = attrs["scene"]
+        info = self._opened()
         problem = None
-        if self.info.names != [v.name for v in self.scene.views]:
-            problem = f"its {len(self.info.names)} views are not this scene's {len(self.scene.views)} views"
+        if info.names != [v.name for v in self.scene.views]:
+            problem = (
+                f"its {len(info.names)} views are not this scene's {len(self.scene.views)} views"
+            )
         elif stored["images_digest"] != self.scene.images_digest():
             problem = "the images changed since it was written"
         elif float(stored["scale"]) != self.scale:
@@ -253,7 +263,7 @@ class SharedStore:
         """The prior group ``name``, created (once, under the creation lock) if absent."""
         if self.info is None:
             self.open()
-        priors = self.info.group["priors"]
+        priors = self._opened().group["priors"]
         # A group is made only once its attributes are written (they come last),
         # so one without them is still being created: wait for the creator.
         if not _made(priors, name) and not self.creator:
@@ -262,7 +272,7 @@ class SharedStore:
                 f"prior '{name}'",
             )
             self.open()
-            priors = self.info.group["priors"]
+            priors = self._opened().group["priors"]
         if not _made(priors, name):
             if remote.is_remote(self.location):
                 group = open_group(self.location, "r+", consolidated=False)
@@ -278,7 +288,7 @@ class SharedStore:
                 finally:
                     writer.__exit__(None, None, None)
             self.open()
-            priors = self.info.group["priors"]
+            priors = self._opened().group["priors"]
         existing = dict(priors[name].attrs.get("priorbake_prior", {}))
         differs = [k for k in PROVENANCE_KEYS if existing.get(k) != attrs.get(k)]
         if differs:
@@ -286,7 +296,7 @@ class SharedStore:
                 f"{self.location}: prior '{name}' was written with other {', '.join(differs)}; "
                 f"rebake it serially with --force, or pass --name to keep both"
             )
-        return PriorWriter(self.info, priors[name])
+        return PriorWriter(self._opened(), priors[name])
 
     def _create_prior(self, priors, name, attrs, has_depth, has_confidence) -> None:
         full = new_prior_attrs(attrs, prior_array_names(has_depth, has_confidence))
@@ -294,7 +304,7 @@ class SharedStore:
         read_element("prior", stamp("prior", full), where)  # validated before anything is made
         group = priors.require_group(name)
         # overwrite: what a creator that died part way left
-        create_prior_arrays(group, full["arrays"], self.info.sizes, overwrite=True)
+        create_prior_arrays(group, full["arrays"], self._opened().sizes, overwrite=True)
         group.require_group("state")
         write_attrs("prior", group, full, where)
         root = open_group(self.location, "r+", consolidated=False)

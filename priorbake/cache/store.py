@@ -17,7 +17,7 @@ from numcodecs import Blosc, blosc
 from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ZstdCodec
 from zarr.storage import LocalStore
 
-from priorbake.cache.remote import zarr_store
+from priorbake.cache.remote import Location, zarr_store
 from priorbake.errors import InputError
 
 __all__ = [
@@ -125,7 +125,7 @@ def create_array(group: Any, name: str, **kwargs) -> Any:
 
 
 def open_group(
-    path: Path, mode: Literal["r", "r+", "a", "w", "w-"], *, consolidated: bool | None = None
+    path: Location, mode: Literal["r", "r+", "a", "w", "w-"], *, consolidated: bool | None = None
 ) -> Any:
     # Any: members of a zarr.Group are typed Array | Group, which every use here would narrow.
     try:
@@ -141,7 +141,7 @@ def open_group(
         ) from None
 
 
-def consolidate(path: Path) -> None:
+def consolidate(path: Location) -> None:
     # zarr warns that consolidated metadata is not in the v3 spec yet; the
     # store stays readable without it, so the warning is noise for users.
     with warnings.catch_warnings():

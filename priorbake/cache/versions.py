@@ -27,6 +27,7 @@ from pathlib import Path
 import jsonschema
 
 from priorbake import __version__
+from priorbake.cache.remote import Location
 from priorbake.errors import InputError, VersionError
 from priorbake.resources import schema
 
@@ -120,7 +121,9 @@ def _what(kind: str) -> str:
     return "cache format version" if kind == "root" else "prior format version"
 
 
-def read_element(kind: str, attrs, where: Path, *, default_version: str | None = None) -> Element:
+def read_element(
+    kind: str, attrs, where: Location, *, default_version: str | None = None
+) -> Element:
     """Check an element's stamp and validate its attributes with its version's reader.
 
     Args:

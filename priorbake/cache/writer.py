@@ -25,13 +25,15 @@ import os
 import shutil
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
+from priorbake.cache import remote
 from priorbake.cache.integrity import camera_problems, complete_done_views, damaged_views
 from priorbake.cache.layout import ARRAY_DTYPES
 from priorbake.cache.lock import StoreLock
+from priorbake.cache.remote import Location
 from priorbake.cache.store import (
     ChunkReader,
     ChunkWriter,
@@ -50,6 +52,7 @@ __all__ = [
     "PROVENANCE_KEYS",
     "STAGING",
     "CacheWriter",
+    "PriorStore",
     "PriorWriter",
     "create_prior_arrays",
     "migrate",
@@ -135,7 +138,7 @@ def _fill(dtype: str):
     return False if kind == "b" else np.nan if kind in "fc" else 0
 
 
-def write_attrs(kind: str, group, attrs: dict, where: Path) -> dict:
+def write_attrs(kind: str, group, attrs: dict, where: Location) -> dict:
     """Stamp, validate and write an element's priorbake attributes; returns what was written."""
     stamped = stamp(kind, attrs)
     read_element(kind, stamped, where)
@@ -536,10 +539,26 @@ class CacheWriter:
         consolidate(self.path)
 
 
+class PriorStore(Protocol):
+    """What :class:`PriorWriter` uses of its store: a :class:`CacheWriter`, or what
+    :mod:`priorbake.cache.shared` knows of a store that work units share."""
+
+    @property
+    def path(self) -> Location: ...
+
+    @property
+    def names(self) -> list[str]: ...
+
+    @property
+    def sizes(self) -> np.ndarray: ...
+
+    def begin_write(self) -> None: ...
+
+
 class PriorWriter:
     """Writes the views of one prior group, and their per-view state."""
 
-    def __init__(self, cache: CacheWriter, group, *, staged: Path | None = None):
+    def __init__(self, cache: PriorStore, group, *, staged: Path | None = None):
         self.cache = cache
         self.group = group
         self.name = group.basename or Path(str(staged)).name
@@ -553,8 +572,8 @@ class PriorWriter:
         self._state_rows: dict = {}
 
     @property
-    def where(self) -> Path:
-        return self.cache.path / "priors" / self.name
+    def where(self) -> Location:
+        return remote.join(self.cache.path, "priors", self.name)
 
     @property
     def attrs(self) -> dict:
@@ -772,6 +791,10 @@ class PriorWriter:
         status = "complete" if bool(self.done.all()) else "partial"
         self.update_attrs({"status": status, "failed": self.failed()})
         if commit and self.staged is not None:
+            # Only a CacheWriter stages a group: units of a shared store write in place.
+            assert isinstance(self.cache, CacheWriter), (
+                "a staged prior group without its CacheWriter"
+            )
             self.group = self.cache.commit_prior(self.name, self.staged)
             self._chunks = {name: ChunkWriter(self.group[name]) for name in self.arrays}
             self._state, self._state_writers, self._state_rows = {}, {}, {}

@@ -19,10 +19,13 @@ from priorbake.bake.pipeline import (
     summary_attrs,
 )
 from priorbake.bake.provenance import scene_digests
+from priorbake.cache.remote import Location
 from priorbake.cache.shared import SharedStore, finish_prior
+from priorbake.cache.writer import PriorWriter
 from priorbake.distributed.plan import BakeRequest
 from priorbake.distributed.units import WorkUnit, units_for_scene
 from priorbake.errors import InputError
+from priorbake.scene.types import Scene
 
 __all__ = ["UnitResult", "UnitRunner", "finish", "finish_stores"]
 
@@ -46,7 +49,7 @@ class UnitResult:
 class _UnitPrior:
     """A prior writer for one unit: views go to the store, failures to the unit's record."""
 
-    def __init__(self, writer):
+    def __init__(self, writer: PriorWriter):
         self.writer = writer
         self.failed: dict[str, str] = {}
         self.normal_sources: dict[str, int] = {}
@@ -74,9 +77,10 @@ class UnitRunner:
         self.request = request
         self._model = model
         self._scene_spec: str | None = None
-        self._scenes = None
+        #: (the scene as loaded, the scene at the bake's scale)
+        self._scenes: tuple[Scene, Scene] | None = None
         self._units: list[WorkUnit] = []
-        self._stores: dict[str, object] = {}
+        self._stores: dict[tuple[str, str], tuple[SharedStore, PriorWriter]] = {}
 
     @property
     def model(self):
@@ -89,25 +93,28 @@ class UnitRunner:
             )
         return self._model
 
-    def _load(self, spec: str):
+    def _load(self, spec: str) -> tuple[Scene, Scene]:
         if spec != self._scene_spec:
             original = self.request.load_scene(spec)
             scene = scale_scene(original, self.request.scale)
             self._scenes = (original, scene)
             self._scene_spec = spec
             self._units = []
+        assert self._scenes is not None, "a scene is loaded once its spec is recorded"
         return self._scenes
 
-    def _writer(self, unit: WorkUnit, scene):
+    def _writer(self, unit: WorkUnit, scene: Scene) -> tuple[SharedStore, PriorWriter]:
         key = (unit.store, unit.prior)
         if key not in self._stores:
+            assert self._scenes is not None, "_writer runs after _load of the unit's scene"
+            original = self._scenes[0]
             model = self.model
             store = SharedStore(
                 unit.store,
                 scene,
                 scale=self.request.scale,
                 creator=unit.index == 0,
-                scene_attrs=scene_digests(self._scenes[0]),
+                scene_attrs=scene_digests(original),
             ).open()
             prior = store.prior(
                 unit.prior,
@@ -181,7 +188,7 @@ class UnitRunner:
             self._model.close()
 
 
-def finish(location: str, prior: str) -> dict:
+def finish(location: Location, prior: str) -> dict:
     """The finishing step of one prior group of a store: status, failures, and the summary
     attributes derived from the arrays exactly as a serial bake derives them."""
     return finish_prior(location, prior, derive=summary_attrs)

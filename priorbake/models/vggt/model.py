@@ -262,7 +262,7 @@ class VGGTModel(PriorModel[VggtPass]):
 
     def __init__(
         self,
-        session: OnnxModel,
+        session: OnnxModel | None,
         roles: dict[str, str],
         *,
         preprocess: str,
@@ -278,6 +278,7 @@ class VGGTModel(PriorModel[VggtPass]):
         #: ``pass``: one scale per forward pass (the pass's depths agree up to
         #: one scale); ``view``: an affine fit per view (see bake.align).
         self.alignment = alignment
+        #: None for a :meth:`planner`, which plans windows and runs nothing.
         self.session = session
         self.roles = dict(roles)
         self.preprocess = preprocess
@@ -369,8 +370,14 @@ class VGGTModel(PriorModel[VggtPass]):
 
     # ---- provenance
 
+    def _onnx(self) -> OnnxModel:
+        if self.session is None:
+            raise RuntimeError("this VGGT is a planner (no ONNX session): load it to run it")
+        return self.session
+
     def attrs(self) -> dict:
-        info = self.session.inputs[self.roles["images"]]
+        session = self._onnx()
+        info = session.inputs[self.roles["images"]]
         if self.preprocess == "pad":
             pre = {"mode": "pad", "size": VGGT_SIZE, "patch": PATCH, "pad_value": 1.0}
         else:
@@ -393,8 +400,8 @@ class VGGTModel(PriorModel[VggtPass]):
         )
         return {
             "model": "vggt",
-            "weights": weights_info(self.session.path),
-            "runtime": self.session.runtime_attrs(),
+            "weights": weights_info(session.path),
+            "runtime": session.runtime_attrs(),
             "preprocess": pre,
             "options": {
                 "max_frames": self.max_frames,
@@ -439,9 +446,10 @@ class VGGTModel(PriorModel[VggtPass]):
         wanted = [self.roles["depth"], self.roles["depth_conf"]]
         if "pose_enc" in self.roles:
             wanted.append(self.roles["pose_enc"])
-        before = self.session.seconds_in_run
-        out = self.session.run({self.roles["images"]: prepared.tensor}, wanted)
-        seconds = self.session.seconds_in_run - before
+        session = self._onnx()
+        before = session.seconds_in_run
+        out = session.run({self.roles["images"]: prepared.tensor}, wanted)
+        seconds = session.seconds_in_run - before
         # finish needs where the views sit, not the input tensor: the state keeps
         # only the layout, so a pass waiting for the writer holds only its outputs.
         result = BatchResult(
@@ -495,7 +503,7 @@ class VGGTModel(PriorModel[VggtPass]):
         return result
 
     def close(self) -> None:
-        self.session.close()
+        self._onnx().close()
 
 
 @dataclass
