@@ -591,7 +591,9 @@ class PriorWriter:
             return array
         state = self.group.require_group("state")
         if key in state:
-            array = state[key]
+            # The config is not stored with the array: a reopened one must write every
+            # chunk too, or a rerun leaves a different set of files than the first run.
+            array = state[key].with_config({"write_empty_chunks": True})
         elif value is None:
             return None
         else:
