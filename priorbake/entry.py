@@ -7,8 +7,10 @@ bake, instead of a traceback.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
+import warnings
 
 from priorbake.errors import Terminated
 
@@ -59,11 +61,24 @@ def interrupt_cause(exc: BaseException) -> KeyboardInterrupt | None:
 
 def interrupt_exit(exc: KeyboardInterrupt) -> None:
     terminated = isinstance(exc, Terminated)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     print(f"Error: {TERMINATED if terminated else INTERRUPTED}", file=sys.stderr)
-    sys.exit(143 if terminated else 130)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # Nothing is written yet at import time. A plain sys.exit here can still end as
+    # "killed by SIGINT" (-2): CPython re-raises an interrupt that lands while an
+    # extension module's import unwinds, so leave without the interpreter's shutdown.
+    os._exit(143 if terminated else 130)
 
 
 def main() -> None:
+    # An interrupt can stop zarr's async calls between creating a coroutine and awaiting
+    # it; the interpreter then warns about it at exit, after our one Error line.
+    warnings.filterwarnings("ignore", "coroutine .* was never awaited", RuntimeWarning)
+    # priorbake consolidates on purpose (docs/cache-format.md); cache/store.py silences this
+    # around its own calls, but a call that an interrupt leaves to finish at exit warns late.
+    warnings.filterwarnings("ignore", "Consolidated metadata is currently not part", UserWarning)
     handle_sigterm()
     try:
         from priorbake.cli import main as cli
@@ -74,4 +89,16 @@ def main() -> None:
         if cause is None:
             raise
         interrupt_exit(cause)
-    cli()
+    try:
+        cli()
+    except SystemExit as exc:
+        if exc.code in (130, 143):
+            # The one Error line is out and what was written is committed; a second
+            # signal, or CPython's re-raise of the first while the interpreter shuts
+            # down, must not turn this into "killed by SIGINT".
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(exc.code)
+        raise

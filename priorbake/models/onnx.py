@@ -136,9 +136,22 @@ def installed_runtimes() -> list[tuple[str, str]]:
 
 def import_onnxruntime() -> ModuleType:
     """The ``onnxruntime`` module, or an :class:`InputError` that says how to install one."""
+    import importlib.util
+
+    from priorbake.entry import interrupt_cause
+
     try:
         import onnxruntime
-    except ImportError:
+    except ImportError as exc:
+        # Ctrl-C or SIGTERM inside the extension's initialisation surfaces as ImportError.
+        cause = interrupt_cause(exc)
+        if cause is not None:
+            raise cause from None
+        if importlib.util.find_spec("onnxruntime") is not None:
+            raise InputError(
+                f"onnxruntime is installed but does not import ({exc}); reinstall one "
+                "distribution: pip install --force-reinstall 'priorbake[cpu]' (or [gpu])"
+            ) from None
         raise InputError(
             "onnxruntime is not installed: pip install 'priorbake[cpu]' (or 'priorbake[gpu]' "
             "for CUDA); plane sweep runs without it"
