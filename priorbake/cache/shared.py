@@ -45,6 +45,7 @@ from priorbake.cache.writer import (
     create_prior_arrays,
     new_prior_attrs,
     prior_array_names,
+    scene_attrs,
     write_attrs,
 )
 from priorbake.errors import CacheLockedError, InputError
@@ -165,19 +166,7 @@ class SharedStore:
         return self.info
 
     def _scene_attrs(self) -> dict:
-        scene = self.scene
-        return {
-            "id": scene.id,
-            "layout": scene.layout,
-            "source": str(scene.root),
-            "image_dir": str(scene.image_dir),
-            "images_digest": scene.images_digest(),
-            "num_views": len(scene.views),
-            "scale": self.scale,
-            "split": scene.split,
-            "has_sparse": scene.has_sparse,
-            **self.extra_scene_attrs,
-        }
+        return scene_attrs(self.scene, self.scale, self.extra_scene_attrs)
 
     def _cache_writer(self) -> CacheWriter:
         """The serial writer, entered (its lock taken) when it is free: a local store and its

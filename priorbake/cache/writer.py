@@ -58,6 +58,7 @@ __all__ = [
     "migrate",
     "new_prior_attrs",
     "prior_array_names",
+    "scene_attrs",
     "write_attrs",
 ]
 
@@ -74,6 +75,22 @@ _STATE: dict[str, tuple[Any, Any]] = {
     "failure": (str, ""),
     "failure_code": ("uint8", 0),
 }
+
+
+def scene_attrs(scene: Scene, scale: float, extra: dict) -> dict:
+    """The root's ``scene`` attributes of a store baked from ``scene`` at ``scale``."""
+    return {
+        "id": scene.id,
+        "layout": scene.layout,
+        "source": str(scene.root),
+        "image_dir": str(scene.image_dir),
+        "images_digest": scene.images_digest(),
+        "num_views": len(scene.views),
+        "scale": scale,
+        "split": scene.split,
+        "has_sparse": scene.has_sparse,
+        **extra,
+    }
 
 
 def prior_array_names(has_depth: bool, has_confidence: bool) -> list[str]:
@@ -313,19 +330,7 @@ class CacheWriter:
         self.lock.release()
 
     def _scene_attrs(self) -> dict:
-        scene = self._scene
-        return {
-            "id": scene.id,
-            "layout": scene.layout,
-            "source": str(scene.root),
-            "image_dir": str(scene.image_dir),
-            "images_digest": scene.images_digest(),
-            "num_views": len(scene.views),
-            "scale": self.scale,
-            "split": scene.split,
-            "has_sparse": scene.has_sparse,
-            **self.extra_scene_attrs,
-        }
+        return scene_attrs(self._scene, self.scale, self.extra_scene_attrs)
 
     def _create(self, *, replace: bool) -> None:
         """Build the store in staging, then move it in with the root ``zarr.json`` last."""
