@@ -36,8 +36,8 @@ from priorbake.derive.consistency import (  # noqa: E402
     _remap_coords,
     _Workspace,
     compute_consistency,
-    consistency_confidence,
 )
+from priorbake.derive.reprojection import consistency_confidence  # noqa: E402
 from priorbake.geometry.cameras import look_at, view_neighbours  # noqa: E402
 from priorbake.scene.types import Scene, View  # noqa: E402
 

@@ -7,8 +7,7 @@ aligned to scene units, the scene's other posed views can vouch for it:
 depths agree with it (the score is defined there). This module runs that score
 over a cache: :func:`iter_consistency` yields it view by view with memory
 bounded by the neighbourhood size, not by the number of views, and
-:func:`compute_consistency` stores it as a derived prior group. The array
-functions are re-exported here, the import path the CLI and the tests use.
+:func:`compute_consistency` stores it as a derived prior group.
 """
 
 from __future__ import annotations
@@ -21,7 +20,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-# The warp internals stay importable from here: bench/bench_consistency.py times them.
 from priorbake.derive.reprojection import (
     _clean_depth,
     _interp_flag,
@@ -29,9 +27,6 @@ from priorbake.derive.reprojection import (
     _remap_coords,  # noqa: F401
     _Workspace,  # noqa: F401
     consistency_confidence,
-    consistency_score,
-    project_depth,
-    warp_depth,
 )
 from priorbake.errors import InputError
 from priorbake.geometry.cameras import view_neighbours
@@ -43,12 +38,8 @@ __all__ = [
     "ConsistencyResult",
     "ConsistencySummary",
     "compute_consistency",
-    "consistency_confidence",
-    "consistency_score",
     "derived_prior_name",
     "iter_consistency",
-    "project_depth",
-    "warp_depth",
 ]
 
 DERIVED_SUFFIX = "+consistency"

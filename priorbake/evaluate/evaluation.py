@@ -1,10 +1,10 @@
 """Priors of a cache against ground truth, view by view and pooled over the scene.
 
 :func:`evaluate_cache` compares one or more priors of a cache with the scene's
-ground truth and returns an :class:`EvalReport`; :func:`priorbake.report.plots.plot_sparsification`
-draws its confidence curves. The pure metrics live in :mod:`priorbake.evaluate.metrics`
-and the ground-truth readers in :mod:`priorbake.evaluate.ground_truth`; both are
-re-exported here, the import path the CLI and the tests use.
+ground truth and returns an :class:`EvalReport`;
+:func:`priorbake.report.plots.plot_sparsification` draws its confidence curves. The
+pure metrics live in :mod:`priorbake.evaluate.metrics` and the ground-truth readers in
+:mod:`priorbake.evaluate.ground_truth`.
 """
 
 from __future__ import annotations
@@ -23,34 +23,22 @@ from priorbake.evaluate.ground_truth import ground_truth_paths, read_ground_trut
 
 # The private helpers are shared so that pooled and per-view numbers come from the same code.
 from priorbake.evaluate.metrics import (
-    _STEPS,
     CONFIDENT,
-    _area,
-    _depth_arrays,
-    _depth_stats,
-    ause,
-    depth_metrics,
+    SPARSIFICATION_STEPS,
+    curve_area,
+    depth_arrays,
+    depth_stats,
     error_split,
     normal_angular_error,
-    random_ause,
     sparsification,
 )
 from priorbake.geometry.fitting import fit_scale_shift
 from priorbake.models.base import DepthKind
 
 __all__ = [
-    "CONFIDENT",
     "EvalReport",
     "TABLE_COLUMNS",
-    "ause",
-    "depth_metrics",
-    "error_split",
     "evaluate_cache",
-    "ground_truth_paths",
-    "normal_angular_error",
-    "random_ause",
-    "read_ground_truth",
-    "sparsification",
 ]
 
 _ALIGN_GT = "per-view fit to ground truth"
@@ -214,7 +202,7 @@ class _Pool:
 
 
 def _stats(err, sq, ratio, nerr) -> dict:
-    out = _depth_stats(err, sq, ratio)
+    out = depth_stats(err, sq, ratio)
     if len(nerr):
         out.update(normal_mean=float(nerr.mean()), normal_median=float(np.median(nerr)))
     else:
@@ -250,8 +238,8 @@ def _metrics(pool: _Pool, steps: int) -> tuple[dict, dict | None]:
         out[f"{key}_above"], out[f"{key}_below"] = split["above"], split["below"]
         if len(e):
             fractions, curve, oracle = sparsification(e, c, steps)
-            a = _area(fractions, curve - oracle)
-            r = _area(fractions, float(e.mean()) - oracle)
+            a = curve_area(fractions, curve - oracle)
+            r = curve_area(fractions, float(e.mean()) - oracle)
             out.update(
                 ause=a, ause_random=r, ause_ratio=a / r if r > 0 else math.nan, ause_error=key
             )
@@ -270,7 +258,7 @@ def evaluate_cache(
     priors: Sequence[str],
     scene_root: str | Path | None = None,
     *,
-    steps: int = _STEPS,
+    steps: int = SPARSIFICATION_STEPS,
 ) -> EvalReport:
     """Compare priors of a cache with the scene's ground truth, per view and per scene.
 
@@ -382,7 +370,7 @@ def evaluate_cache(
             view_pool.foreground = int(fg.sum())
             view_pool.has_conf = conf is not None
             if pred is not None and gt_depth is not None:
-                ok, err, sq, ratio = _depth_arrays(pred, gt_depth, fg)
+                ok, err, sq, ratio = depth_arrays(pred, gt_depth, fg)
                 view_pool.depth_err.append(err)
                 view_pool.depth_sq.append(sq)
                 view_pool.depth_ratio.append(ratio)

@@ -23,15 +23,19 @@ from priorbake.checks import Dims, check_array, check_shape
 
 __all__ = [
     "CONFIDENT",
+    "SPARSIFICATION_STEPS",
     "ause",
+    "curve_area",
+    "depth_arrays",
     "depth_metrics",
+    "depth_stats",
     "error_split",
     "normal_angular_error",
     "random_ause",
     "sparsification",
 ]
 
-_STEPS = 20
+SPARSIFICATION_STEPS = 20
 
 
 def depth_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> dict:
@@ -52,11 +56,11 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = No
     else:
         mask = np.asarray(mask, dtype=bool)
         check_shape("mask", mask, "H W", dims)
-    _, err, sq, ratio = _depth_arrays(pred, gt, mask)
-    return {**_depth_stats(err, sq, ratio), "pixels": int(len(err))}
+    _, err, sq, ratio = depth_arrays(pred, gt, mask)
+    return {**depth_stats(err, sq, ratio), "pixels": int(len(err))}
 
 
-def _depth_arrays(pred: np.ndarray, gt: np.ndarray, fg: np.ndarray):
+def depth_arrays(pred: np.ndarray, gt: np.ndarray, fg: np.ndarray):
     """Per-pixel depth errors where ``fg`` holds and both depths are valid.
 
     Returns (ok (H, W) bool, abs rel error (P,), squared error (P,),
@@ -71,8 +75,8 @@ def _depth_arrays(pred: np.ndarray, gt: np.ndarray, fg: np.ndarray):
     return ok, np.abs(p - g) / g, (p - g) ** 2, ratio
 
 
-def _depth_stats(err: np.ndarray, sq: np.ndarray, ratio: np.ndarray) -> dict:
-    """{abs_rel, rmse, delta_1_25} of :func:`_depth_arrays`' (P,) values; NaN when P = 0."""
+def depth_stats(err: np.ndarray, sq: np.ndarray, ratio: np.ndarray) -> dict:
+    """{abs_rel, rmse, delta_1_25} of :func:`depth_arrays`' (P,) values; NaN when P = 0."""
     if len(err) == 0:
         return {"abs_rel": math.nan, "rmse": math.nan, "delta_1_25": math.nan}
     return {
@@ -154,7 +158,7 @@ def _remaining_means(
 
 
 def sparsification(
-    error: np.ndarray, confidence: np.ndarray, steps: int = _STEPS
+    error: np.ndarray, confidence: np.ndarray, steps: int = SPARSIFICATION_STEPS
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sparsification curve of a confidence and the oracle curve.
 
@@ -183,13 +187,13 @@ def sparsification(
     return fractions, curve, oracle
 
 
-def _area(fractions: np.ndarray, values: np.ndarray) -> float:
+def curve_area(fractions: np.ndarray, values: np.ndarray) -> float:
     if not np.all(np.isfinite(values)):
         return math.nan
     return float(np.trapezoid(values, fractions))
 
 
-def ause(error: np.ndarray, confidence: np.ndarray, steps: int = _STEPS) -> float:
+def ause(error: np.ndarray, confidence: np.ndarray, steps: int = SPARSIFICATION_STEPS) -> float:
     """Area under the sparsification error: area between the curve and the oracle.
 
     Args:
@@ -198,10 +202,10 @@ def ause(error: np.ndarray, confidence: np.ndarray, steps: int = _STEPS) -> floa
         The area over the removed fraction [0, (steps - 1)/steps], in error units; 0 for the oracle.
     """
     fractions, curve, oracle = sparsification(error, confidence, steps)
-    return _area(fractions, curve - oracle)
+    return curve_area(fractions, curve - oracle)
 
 
-def random_ause(error: np.ndarray, steps: int = _STEPS) -> float:
+def random_ause(error: np.ndarray, steps: int = SPARSIFICATION_STEPS) -> float:
     """Expected AUSE of a random confidence: its curve stays at the mean error.
 
     Args:
@@ -213,7 +217,7 @@ def random_ause(error: np.ndarray, steps: int = _STEPS) -> float:
     if len(error) == 0:
         return math.nan
     fractions, _, oracle = sparsification(error, np.zeros_like(error), steps)
-    return _area(fractions, float(error.mean()) - oracle)
+    return curve_area(fractions, float(error.mean()) - oracle)
 
 
 def error_split(error: np.ndarray, confidence: np.ndarray, threshold: float = CONFIDENT) -> dict:

@@ -24,7 +24,8 @@ import pytest
 
 import priorbake
 from priorbake.bake.pipeline import bake
-from priorbake.models.vggt.model import VGGTModel, place_batch
+from priorbake.models.vggt.model import VGGTModel
+from priorbake.models.vggt.preprocess import place_batch
 from priorbake.scene import load_scene
 from priorbake.scene.images import load_image
 from tests.support.scenes import SceneInfo, write_colmap_scene

@@ -12,10 +12,12 @@ from priorbake.cache.writer import CacheWriter
 from priorbake.derive.consistency import (
     _LRU,
     compute_consistency,
-    consistency_confidence,
-    consistency_score,
     derived_prior_name,
     iter_consistency,
+)
+from priorbake.derive.reprojection import (
+    consistency_confidence,
+    consistency_score,
     project_depth,
     warp_depth,
 )

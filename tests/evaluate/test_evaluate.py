@@ -13,15 +13,14 @@ import pytest
 from priorbake.bake.pipeline import prior_attrs
 from priorbake.cache.writer import CacheWriter
 from priorbake.errors import InputError
-from priorbake.evaluate.evaluation import (
-    TABLE_COLUMNS,
+from priorbake.evaluate.evaluation import TABLE_COLUMNS, evaluate_cache
+from priorbake.evaluate.ground_truth import read_ground_truth
+from priorbake.evaluate.metrics import (
     ause,
     depth_metrics,
     error_split,
-    evaluate_cache,
     normal_angular_error,
     random_ause,
-    read_ground_truth,
     sparsification,
 )
 from priorbake.models.planesweep.model import PlaneSweepModel

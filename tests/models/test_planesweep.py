@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from priorbake.errors import InputError
-from priorbake.evaluate.evaluation import (
+from priorbake.evaluate.metrics import (
     depth_metrics,
     normal_angular_error,
     random_ause,
@@ -19,13 +19,13 @@ from priorbake.geometry.cameras import project
 from priorbake.geometry.confidence import normalize_confidence
 from priorbake.geometry.normals import normals_from_depth
 from priorbake.models.planesweep.cost import (
-    _band_winner,
-    _coarse_size,
-    _coarse_window,
-    _peak_values,
     _plane_maps,
-    _sweep_volume,
     _winner,
+    band_winner,
+    coarse_size,
+    coarse_window,
+    peak_values,
+    sweep_volume,
 )
 from priorbake.models.planesweep.model import (
     PlaneSweepModel,
@@ -144,7 +144,7 @@ def test_sweep_volume_is_the_pooled_ncc_of_each_side(groups):
             ]
         )
         sources.append((img, Hs))
-    volume, best, scale = _sweep_volume(ref, sources, groups, n)
+    volume, best, scale = sweep_volume(ref, sources, groups, n)
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     expected = np.full((planes, h, w), -np.inf)
     self_sum = _box(ref * ref, n)
@@ -231,12 +231,12 @@ def test_a_band_over_every_plane_is_the_full_sweep():
         for img, j in zip(imgs, (1, 11), strict=True)
     ]
     groups = [[0], [1]]
-    volume, best, scale = _sweep_volume(ref, sources, groups, 5)
+    volume, best, scale = sweep_volume(ref, sources, groups, 5)
     inv_full, conf_full = _winner(volume, inv_depths, best=best, scale=scale)
-    _, c2 = _peak_values(volume, best, scale)
+    _, c2 = peak_values(volume, best, scale)
     # centre 4 +- 4: every plane, for every pixel
     centre = np.full((h, w), 4, np.int32)
-    inv_band, conf_band = _band_winner(ref, sources, groups, 5, inv_depths, centre, c2, 4)
+    inv_band, conf_band = band_winner(ref, sources, groups, 5, inv_depths, centre, c2, 4)
     both = np.isfinite(inv_full) & np.isfinite(inv_band)
     assert both.mean() > 0.5
     assert (np.isfinite(inv_full) == np.isfinite(inv_band)).mean() > 0.99
@@ -247,9 +247,9 @@ def test_a_band_over_every_plane_is_the_full_sweep():
 
 
 def test_coarse_level_sizes():
-    assert _coarse_size((96, 72)) == (48, 36)
-    assert _coarse_size((30, 20)) is None  # under 16 pixels a side: single level
-    assert [_coarse_window(n) for n in (3, 5, 7, 9)] == [3, 3, 5, 5]
+    assert coarse_size((96, 72)) == (48, 36)
+    assert coarse_size((30, 20)) is None  # under 16 pixels a side: single level
+    assert [coarse_window(n) for n in (3, 5, 7, 9)] == [3, 3, 5, 5]
 
 
 def test_coarse_to_fine_agrees_with_the_single_level(small):

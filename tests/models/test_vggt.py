@@ -25,16 +25,13 @@ import pytest
 from priorbake.bake.align import ViewFailed, check_prediction
 from priorbake.errors import InputError, ShapeError
 from priorbake.models.base import Batch
-from priorbake.models.vggt.model import (
-    VGGTModel,
+from priorbake.models.vggt.model import VGGTModel, decode_pose_enc, frames_first, quat_to_rotation
+from priorbake.models.vggt.preprocess import (
     crop_geometry,
-    decode_pose_enc,
-    frames_first,
     pad_geometry,
     place_batch,
     preprocess_crop,
     preprocess_pad,
-    quat_to_rotation,
     uncrop,
     unpad,
     unplace,

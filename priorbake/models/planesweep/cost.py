@@ -10,7 +10,16 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["neighbour_groups"]
+__all__ = [
+    "band_winner",
+    "coarse_size",
+    "coarse_window",
+    "neighbour_groups",
+    "normalised_grey",
+    "peak_values",
+    "smooth_inverse_depth",
+    "sweep_volume",
+]
 
 # the smallest grey-level variance a window may have (std 1 % of the range), so
 # that flat regions (sky, saturated areas) correlate with nothing
@@ -25,7 +34,7 @@ _LOG_WEIGHT_FLOOR = -60.0
 _PEAK_HALF_WIDTH = 2
 
 
-def _normalised(grey: np.ndarray, win: tuple[int, int]) -> np.ndarray:
+def normalised_grey(grey: np.ndarray, win: tuple[int, int]) -> np.ndarray:
     """Grey image with its windowed mean removed and windowed std divided out.
 
     Normalising each image once, by its own local statistics, stands in for
@@ -134,7 +143,7 @@ def neighbour_groups(
 
 
 class _PooledNcc:
-    """Buffers and window sums for one plane's pooled NCC (see _sweep_volume).
+    """Buffers and window sums for one plane's pooled NCC (see sweep_volume).
 
     Args:
         ref_norm: (H, W) float32 normalised reference.
@@ -180,7 +189,7 @@ class _PooledNcc:
                 cv2.max(out, cross_sum, dst=out)
 
 
-def _sweep_volume(
+def sweep_volume(
     ref_norm: np.ndarray,
     sources: list[tuple[np.ndarray, np.ndarray]],
     groups: list[list[int]],
@@ -200,7 +209,7 @@ def _sweep_volume(
     the winner nor the parabola: ``scale`` multiplies it back.
 
     Args:
-        ref_norm: (H, W) float32 normalised reference (see _normalised).
+        ref_norm: (H, W) float32 normalised reference (see normalised_grey).
         sources: per neighbour, its normalised image and (D, 3, 3) homographies.
         groups: lists of indices into ``sources``, all of one size.
         window: window side (odd).
@@ -260,13 +269,13 @@ def _peak_confidence(
     )
 
 
-def _peak_values(
+def peak_values(
     volume: np.ndarray, best: np.ndarray, scale: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray]:
     """The winner's cost and the best cost outside its peak (planes farther than _PEAK_HALF_WIDTH).
 
     Args:
-        volume: (D, H, W) float32 as _sweep_volume gives it.
+        volume: (D, H, W) float32 as sweep_volume gives it.
         best: (H, W) integer first best plane.
         scale: (H, W) float32 factor turning the volume into NCC, or None.
     Returns:
@@ -323,14 +332,14 @@ def _winner(
     c_hi = flat[np.minimum(best_flat + 1, n_planes - 1), pixels].reshape(h, w)
     # the best plane outside the winner's peak: how unambiguous the peak is
     c1_raw = flat[best_flat, pixels].reshape(h, w)
-    c1, c2 = _peak_values(volume, best, scale)
+    c1, c2 = peak_values(volume, best, scale)
     offset = _parabola_offset(c_lo, c1_raw, c_hi)
     step = (inv_depths[-1] - inv_depths[0]) / (n_planes - 1)
     inv = (inv_depths[0] + (best.astype(np.float32) + offset) * step).astype(np.float32)
     return _peak_confidence(inv, c1, c2, best, n_planes)
 
 
-def _smooth_inverse_depth(
+def smooth_inverse_depth(
     inv: np.ndarray, weight: np.ndarray, radius: int, *, relative: float, step: int = 1
 ) -> np.ndarray:
     """Confidence-weighted, depth-guided smoothing of an inverse-depth map.
@@ -386,12 +395,12 @@ def _smooth_inverse_depth(
     return out.astype(np.float32)
 
 
-def _coarse_window(window: int) -> int:
+def coarse_window(window: int) -> int:
     """The coarse level's NCC window: the fine one halved, rounded up to an odd side (7 -> 5)."""
     return max(3, ((window + 1) // 2) | 1)
 
 
-def _coarse_size(size: tuple[int, int]) -> tuple[int, int] | None:
+def coarse_size(size: tuple[int, int]) -> tuple[int, int] | None:
     """The coarse level's size, half the working size; None when that is under 16 pixels a side."""
     w, h = size
     coarse = (round(w / 2), round(h / 2))
@@ -415,7 +424,7 @@ def _plane_maps(homographies: np.ndarray, inv_depths: np.ndarray, size: tuple[in
     return P, e
 
 
-def _band_winner(
+def band_winner(
     ref_norm: np.ndarray,
     sources: list[tuple[np.ndarray, np.ndarray]],
     groups: list[list[int]],
@@ -427,7 +436,7 @@ def _band_winner(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The fine sweep: per pixel the planes ``centre - band .. centre + band``, at full resolution.
 
-    The cost is _sweep_volume's pooled NCC; each neighbour is resampled per
+    The cost is sweep_volume's pooled NCC; each neighbour is resampled per
     band offset with a per-pixel map (cv2.remap) since the planes differ from
     pixel to pixel. The winner is refined by a parabola like _winner's, and
     its confidence is its NCC times the margin over ``c2``, the best NCC

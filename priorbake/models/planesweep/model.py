@@ -45,15 +45,15 @@ from priorbake.geometry.cameras import camera_centers, pixel_offset, relative_po
 from priorbake.geometry.resample import resize_map, scale_intrinsics
 from priorbake.models.base import Batch, BatchResult, DepthKind, PriorModel, ViewPrediction
 from priorbake.models.planesweep.cost import (
-    _band_winner,
-    _coarse_size,
-    _coarse_window,
-    _normalised,
-    _peak_values,
-    _smooth_inverse_depth,
-    _sweep_volume,
     _winner,
+    band_winner,
+    coarse_size,
+    coarse_window,
     neighbour_groups,
+    normalised_grey,
+    peak_values,
+    smooth_inverse_depth,
+    sweep_volume,
 )
 from priorbake.scene.images import LoadedImage
 from priorbake.scene.types import Scene, View
@@ -345,7 +345,7 @@ class PlaneSweepModel(PriorModel):
             "band": self.band,
             "levels": (
                 "coarse: all planes at half the working size (area downsampled, NCC window "
-                f"{_coarse_window(self.window)}, normalisation window {(self.window + _NORM_EXTRA) // 2}); "
+                f"{coarse_window(self.window)}, normalisation window {(self.window + _NORM_EXTRA) // 2}); "
                 f"fine: the {2 * self.band + 1} planes around the coarse winner per pixel at the "
                 "working size (full window), its winner refined by the parabola; the margin's "
                 "second-best plane comes from the coarse level"
@@ -429,11 +429,11 @@ class PlaneSweepModel(PriorModel):
         K_ref = scale_intrinsics(view.K, view.size, size)
 
         # each image is normalised over a window wider than the NCC's (see
-        # _normalised): measured on the demo scene, +8 pixels balances the
+        # normalised_grey): measured on the demo scene, +8 pixels balances the
         # confident fraction (wider: more) against its accuracy (wider: less)
         norm_win = (self.window + _NORM_EXTRA, self.window + _NORM_EXTRA)
         ref_grey = _grey(images[ref].rgb, size)
-        ref_norm = _normalised(ref_grey, norm_win)
+        ref_norm = normalised_grey(ref_grey, norm_win)
         src, greys, poses, centres = [], [], [], []
         for j in sources:
             g = _grey(images[j].rgb, self._work_size(scene.views[j]))
@@ -443,23 +443,25 @@ class PlaneSweepModel(PriorModel):
             homographies = plane_homographies(
                 K_ref, view.cam_from_world, K_src, scene.views[j].cam_from_world, 1.0 / inv_depths
             )
-            src.append((_normalised(g, norm_win), homographies))
+            src.append((normalised_grey(g, norm_win), homographies))
             greys.append(g)
             poses.append(scene.views[j].cam_from_world)
             centres.append(camera_centers(scene.views[j].cam_from_world[None])[0])
         top_k = min(self.top_k if self.top_k is not None else (len(src) + 1) // 2, len(src))
         groups = neighbour_groups(view.cam_from_world, np.array(centres), top_k)
-        coarse = _coarse_size(size) if self.coarse_to_fine else None
+        coarse = coarse_size(size) if self.coarse_to_fine else None
         if coarse is None:
-            volume, best, scale = _sweep_volume(ref_norm, src, groups, self.window)
+            volume, best, scale = sweep_volume(ref_norm, src, groups, self.window)
             inv, conf = _winner(volume, inv_depths, best=best, scale=scale)
         else:
             # the coarse level: every plane on a quarter of the pixels, area
             # downsampled images, NCC and normalisation windows about halved
             K_c = scale_intrinsics(view.K, view.size, coarse)
-            win_c = _coarse_window(self.window)
+            win_c = coarse_window(self.window)
             norm_c = ((self.window + _NORM_EXTRA) // 2,) * 2
-            ref_c = _normalised(cv2.resize(ref_grey, coarse, interpolation=cv2.INTER_AREA), norm_c)
+            ref_c = normalised_grey(
+                cv2.resize(ref_grey, coarse, interpolation=cv2.INTER_AREA), norm_c
+            )
             src_c = []
             for j, g, pose in zip(sources, greys, poses, strict=True):
                 g_size = (g.shape[1], g.shape[0])
@@ -467,15 +469,15 @@ class PlaneSweepModel(PriorModel):
                 g_c = cv2.resize(g, g_c_size, interpolation=cv2.INTER_AREA)
                 K_src_c = scale_intrinsics(scene.views[j].K, scene.views[j].size, g_c_size)
                 H_c = plane_homographies(K_c, view.cam_from_world, K_src_c, pose, 1.0 / inv_depths)
-                src_c.append((_normalised(g_c, norm_c), H_c))
-            volume_c, best_c, scale_c = _sweep_volume(ref_c, src_c, groups, win_c)
-            _, c2_c = _peak_values(volume_c, best_c, scale_c)
+                src_c.append((normalised_grey(g_c, norm_c), H_c))
+            volume_c, best_c, scale_c = sweep_volume(ref_c, src_c, groups, win_c)
+            _, c2_c = peak_values(volume_c, best_c, scale_c)
             del volume_c
             # the fine level: the band of planes around the coarse winner, at
             # every pixel of the working size
             centre = cv2.resize(best_c.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
             c2 = cv2.resize(c2_c, size, interpolation=cv2.INTER_NEAREST)
-            inv, conf = _band_winner(
+            inv, conf = band_winner(
                 ref_norm,
                 src,
                 groups,
@@ -486,7 +488,7 @@ class PlaneSweepModel(PriorModel):
                 self.band,
             )
         if self.smooth > 0:
-            inv = _smooth_inverse_depth(
+            inv = smooth_inverse_depth(
                 inv, conf, self.smooth, relative=self.smooth_range, step=_SMOOTH_STEP
             )
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -3,7 +3,7 @@
 The public export (``input_images`` [S, 3, 518, 518], RGB in [0, 1]) takes
 VGGT's "pad" preprocessing; exports with a dynamic height take "crop"
 preprocessing (both, and their exact inverse, in
-:mod:`priorbake.models.vggt.preprocess`; re-exported here).
+:mod:`priorbake.models.vggt.preprocess`).
 
 Outputs are found by name: ``depth`` [1, S, H, W, 1], ``depth_conf``
 [1, S, H, W] (raw ``1 + exp(x)``), ``pose_enc`` [1, S, 9]; a missing leading
@@ -31,13 +31,7 @@ from priorbake.models.vggt.preprocess import (
     PREPROCESS_MODES,
     VGGT_SIZE,
     Placement,
-    crop_geometry,
-    pad_geometry,
     place_batch,
-    preprocess_crop,
-    preprocess_pad,
-    uncrop,
-    unpad,
     unplace,
 )
 from priorbake.models.vggt.windows import plan_windows
@@ -46,25 +40,13 @@ from priorbake.scene.types import Scene
 
 __all__ = [
     "DEFAULT_MAX_FRAMES",
-    "PATCH",
-    "PREPROCESS_MODES",
-    "VGGT_SIZE",
     "PassLayout",
-    "Placement",
     "VGGTModel",
     "VggtPass",
-    "crop_geometry",
     "decode_pose_enc",
     "frames_first",
     "input_layout",
-    "pad_geometry",
-    "place_batch",
-    "preprocess_crop",
-    "preprocess_pad",
     "quat_to_rotation",
-    "uncrop",
-    "unpad",
-    "unplace",
 ]
 
 #: Frames per forward pass when ``--max-frames`` is not given: about 7 GB on
