@@ -44,9 +44,17 @@ def smooth_pixels(info: SceneInfo, view: int, margin: int = 3) -> np.ndarray:
 
 
 def inverse_depth_model(
-    path: Path, info: SceneInfo, *, scale: float = 1.0, offset: float = 0.0, pose_enc=None, **kwargs
+    path: Path,
+    info: SceneInfo,
+    *,
+    scale: float = 1.0,
+    offset: float = 0.0,
+    frames_scale: float = 0.0,
+    pose_enc=None,
+    **kwargs,
 ) -> Path:
-    """depth = scale * true depth + offset, decoded from the image's inverse-depth encoding."""
+    """depth = (scale * true depth + offset) * (1 + frames_scale * S), decoded from the
+    image's inverse-depth encoding (S frames in the pass)."""
     vggt_model(
         path,
         depth=DepthFn(
@@ -55,6 +63,7 @@ def inverse_depth_model(
             in_offset=info.inv_min,
             scale=scale,
             offset=offset,
+            frames_scale=frames_scale,
         ),
         conf=ConfFn(channel=1, scale=3.0, offset=0.0),
         pose_enc="identity" if pose_enc is None else pose_enc,
@@ -222,6 +231,36 @@ def test_one_scale_per_pass_is_recovered_and_shared(tmp_path, outliers):
         scale, shift, _ = scales.pop()
         assert scale == pytest.approx(1 / a, rel=REL) and shift == 0.0
     assert prior.attrs["depth"]["aligned"] == "sparse"
+
+
+def test_passes_with_different_scales_each_recover_their_own(tmp_path):
+    """Two passes of one bake in different units (the stand-in's depth is
+    a * (1 + k * S) * z for a pass of S frames; 5 views in windows of at most 3
+    give passes of 3 and 2): each pass's scale is its own factor's inverse, and
+    the views of a pass share it."""
+    info = write_colmap_scene(
+        tmp_path / "scenes" / "two", n_views=5, image_mode="inverse_depth", n_points=300
+    )
+    scene = load_scene(info.root)
+    a, k = 0.37, 0.5
+    weights = inverse_depth_model(tmp_path / "m.onnx", info, scale=a, frames_scale=k)
+    model = VGGTModel.load(weights, "cpu", max_frames=3)
+    batches = model.plan(scene)
+    assert sorted(len(b.run) for b in batches) == [2, 3]
+    summary = bake(scene, model, tmp_path / "cache.zarr")
+    assert summary.failed == {} and summary.methods == {"pass": 5}
+    prior = priorbake.open_cache(tmp_path / "cache.zarr").prior("vggt")
+    check_depth(prior, info)
+    recovered = []
+    for batch in batches:
+        scales = {tuple(prior[i].alignment) for i in batch.write}
+        assert len(scales) == 1
+        scale, shift, _ = scales.pop()
+        assert scale == pytest.approx(1 / (a * (1 + k * len(batch.run))), rel=REL)
+        assert shift == 0.0
+        recovered.append(scale)
+    # the factors are 0.37 * 2 and 0.37 * 2.5: a shared scale could not pass both
+    assert abs(recovered[0] / recovered[1] - 1) > 0.1
 
 
 def test_pass_scale_falls_back_to_confidence_weights(tmp_path):

@@ -8,7 +8,9 @@ The bodies are simple enough that a test knows every output value:
 
 - depth = ``scale * f(in_scale * x[:, c] + in_offset) + offset`` with f the
   identity, 1/u (for scenes whose image encodes inverse depth) or sqrt (NaN
-  where u < 0), plus optionally a multiple of the whole pass's mean;
+  where u < 0), plus optionally a multiple of the whole pass's mean, and
+  optionally times ``1 + frames_scale * S`` (a scale that differs between
+  passes of different sizes);
 - depth_conf = ``1 + exp(scale * x[:, c] + offset)`` (VGGT's expp1 activation);
 - pose_enc = a constant table (V, 9), or one constant row for every frame;
 - optional real work (3x3 convolutions over every frame) that adds
@@ -40,6 +42,9 @@ class DepthFn:
     inverse depth) or ``"sqrt"`` (NaN where u < 0: a model that fails on some views).
     ``pass_mean`` adds ``pass_mean * mean(x)`` over the whole pass (all frames), so
     the output depends on which views share a forward pass, as VGGT's does.
+    ``frames_scale`` multiplies the depth by ``1 + frames_scale * S`` (S frames in
+    the pass): one unknown scale per pass that differs between passes of
+    different sizes, as VGGT's units differ between passes.
     """
 
     channel: int = 0
@@ -49,6 +54,7 @@ class DepthFn:
     in_scale: float = 1.0
     in_offset: float = 0.0
     pass_mean: float = 0.0
+    frames_scale: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -165,6 +171,14 @@ def vggt_model(
         nodes.append(helper.make_node("Mul", ["d_pmean", "d_pm_w"], ["d_pm"]))
         nodes.append(helper.make_node("Add", [d_val, "d_pm"], ["d_with_pm"]))
         d_val = "d_with_pm"
+    if depth.frames_scale:
+        nodes.append(helper.make_node("Shape", [x], ["d_shape"]))
+        nodes.append(_i64("d_s_idx", 0))
+        nodes.append(helper.make_node("Gather", ["d_shape", "d_s_idx"], ["d_s_i64"], axis=0))
+        nodes.append(helper.make_node("Cast", ["d_s_i64"], ["d_s"], to=onnx.TensorProto.FLOAT))
+        factor = affine("dfs", "d_s", depth.frames_scale, 1.0)
+        nodes.append(helper.make_node("Mul", [d_val, factor], ["d_framed"]))
+        d_val = "d_framed"
     if work_layers > 0:
         rng = np.random.default_rng(0)
         cur, cin = x, 3
