@@ -24,6 +24,7 @@ from priorbake.models.planesweep.cost import (
     band_winner,
     coarse_size,
     coarse_window,
+    fill_holes,
     peak_values,
     sweep_volume,
 )
@@ -311,6 +312,78 @@ def test_plan_attrs_and_options(small):
 def test_bad_options(kwargs, message):
     with pytest.raises(InputError, match=f"^{message}$"):
         PlaneSweepModel(**kwargs)
+
+
+def _slanted_plane(h=40, w=50):
+    """Inverse depth of a slanted plane (linear in the pixel), confidence rising to 0.9."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    inv = (0.5 + 0.001 * xx + 0.0005 * yy).astype(np.float32)  # 1.1 % over 5 x 5
+    conf = (0.6 + 0.3 * xx / (w - 1)).astype(np.float32)
+    return inv, conf
+
+
+def _holed(inv, conf, region):
+    inv, conf = inv.copy(), conf.copy()
+    inv[region], conf[region] = np.nan, 0.0
+    return inv, conf
+
+
+FILL = {"radius": 2, "max_area": 16, "tolerance": 0.02}
+
+
+def test_fill_holes_fills_a_small_hole_on_one_surface_below_its_support():
+    truth, conf0 = _slanted_plane()
+    region = (slice(20, 23), slice(30, 33))  # 9 pixels
+    inv, conf = _holed(truth, conf0, region)
+    out, c, filled = fill_holes(inv, conf, **FILL)
+    assert filled.sum() == 9 and filled[region].all()
+    # a weighted mean of a linear field within 2 pixels: within 0.5 % of the plane
+    np.testing.assert_allclose(out[region], truth[region], rtol=5e-3)
+    # the rest untouched
+    np.testing.assert_array_equal(out[~filled], inv[~filled])
+    np.testing.assert_array_equal(c[~filled], conf[~filled])
+    # no higher than the least confident support pixel (columns 28..34), at most half the largest
+    assert (c[region] <= conf0[18:25, 28:35].min()).all()
+    assert (c[region] <= 0.5 * conf.max()).all() and (c[region] > 0).all()
+    # normalised per view, a fill is never confident (C > 0.5)
+    assert (normalize_confidence(c)[filled] <= 0.5).all()
+
+
+def test_fill_holes_leaves_edges_large_holes_and_the_border_alone():
+    truth, conf0 = _slanted_plane()
+    # a depth edge through the hole: two surfaces 20 % apart
+    step = truth.copy()
+    step[:, 31:] *= 1.2
+    inv, conf = _holed(step, conf0, (slice(20, 23), slice(30, 33)))
+    assert not fill_holes(inv, conf, **FILL)[2].any()
+    # 25 pixels > max_area
+    inv, conf = _holed(truth, conf0, (slice(20, 25), slice(30, 35)))
+    assert not fill_holes(inv, conf, **FILL)[2].any()
+    assert fill_holes(inv, conf, **{**FILL, "max_area": 25})[2].sum() == 25 - 1  # centre: 3 px off
+    # touching the border: nothing beyond it says what is there
+    inv, conf = _holed(truth, conf0, (slice(0, 2), slice(30, 33)))
+    assert not fill_holes(inv, conf, **FILL)[2].any()
+    # no support of positive confidence
+    inv, conf = _holed(truth, np.zeros_like(conf0), (slice(20, 23), slice(30, 33)))
+    assert not fill_holes(inv, conf, **FILL)[2].any()
+
+
+def test_fill_holes_option_only_adds_low_confidence_depth(small):
+    scene = load_scene(str(small))
+    assert PlaneSweepModel().fill_holes is False  # off by default: see the README's figures
+    on = PlaneSweepModel(num_planes=48, fill_holes=True)
+    assert on.options()["fill_holes"] is True and "NaN holes" in on.options()["hole_filling"]
+    assert PlaneSweepModel().options()["hole_filling"] == "none"
+    before = _run_view(scene, PlaneSweepModel(num_planes=48), 1)
+    after = _run_view(scene, on, 1)
+    was = np.isfinite(before.depth_model)
+    assert (np.isfinite(after.depth_model) >= was).all()
+    np.testing.assert_array_equal(after.depth_model[was], before.depth_model[was])
+    np.testing.assert_array_equal(after.confidence_raw[was], before.confidence_raw[was])
+    added = np.isfinite(after.depth_model) & ~was
+    assert added.any()
+    C = normalize_confidence(after.confidence_raw)
+    assert (C[added] <= 0.5).all()
 
 
 def _run_view(scene, model, i):

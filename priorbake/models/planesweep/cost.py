@@ -14,6 +14,7 @@ __all__ = [
     "band_winner",
     "coarse_size",
     "coarse_window",
+    "fill_holes",
     "neighbour_groups",
     "normalised_grey",
     "peak_values",
@@ -393,6 +394,76 @@ def smooth_inverse_depth(
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.where(valid & (den > 1e-6), num / den, np.nan)
     return out.astype(np.float32)
+
+
+def fill_holes(
+    inv: np.ndarray,
+    conf: np.ndarray,
+    *,
+    radius: int,
+    max_area: int,
+    tolerance: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fill small NaN holes from the surface around them, with a low confidence.
+
+    A NaN pixel is filled when its hole (8-connected NaN component) has at
+    most ``max_area`` pixels and does not touch the image border, and the
+    valid pixels of positive confidence within ``radius`` of it (at least 3 of
+    them) all agree: (max - min) / min of their inverse depths <= ``tolerance``,
+    i.e. one surface, not an edge between two. The value is their
+    confidence-weighted mean inverse depth; the confidence is the smaller of
+    their least confidence and half the view's largest, so a fill never
+    outranks its support and, after the per-view min-max normalisation (whose
+    minimum is >= 0), stays at or below 0.5: outside the confident set. (The
+    bake normalises inside the view's mask; where the mask leaves out the
+    view's most confident pixel, the bound is 0.5 x that pixel's confidence
+    over the mask's largest.) Filled pixels get no evidence of their own, so
+    they are marked by this low confidence rather than counted as matched.
+
+    Args:
+        inv: (H, W) float32 inverse depth, NaN where invalid.
+        conf: (H, W) float32 confidence >= 0 (0 where ``inv`` is NaN).
+        radius: support window half width in pixels, >= 1.
+        max_area: largest hole in pixels that is filled.
+        tolerance: largest relative spread of the support's inverse depths.
+    Returns:
+        inv (H, W) float32, conf (H, W) float32, filled (H, W) bool.
+    """
+    holes = ~np.isfinite(inv)
+    filled = np.zeros(inv.shape, dtype=bool)
+    if not holes.any() or holes.all():
+        return inv, conf, filled
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(holes.astype(np.uint8), connectivity=8)
+    h, w = inv.shape
+    x0, y0 = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
+    x1 = x0 + stats[:, cv2.CC_STAT_WIDTH]
+    y1 = y0 + stats[:, cv2.CC_STAT_HEIGHT]
+    small = (stats[:, cv2.CC_STAT_AREA] <= max_area) & (x0 > 0) & (y0 > 0) & (x1 < w) & (y1 < h)
+    small[0] = False  # label 0 is the valid pixels
+    candidate = holes & small[labels]
+    if not candidate.any():
+        return inv, conf, filled
+    support = np.isfinite(inv) & (conf > 0)
+    side = 2 * radius + 1
+    kernel = np.ones((side, side), np.uint8)
+    weight = np.where(support, conf, 0.0).astype(np.float32)
+    value = np.where(support, inv, 0.0).astype(np.float32)
+    count = cv2.boxFilter(support.astype(np.float32), -1, (side, side), normalize=False)
+    den = cv2.boxFilter(weight, -1, (side, side), normalize=False)
+    num = cv2.boxFilter(weight * value, -1, (side, side), normalize=False)
+    # finite stand-ins for "no support" (inverse depths are > 0), so that no
+    # subtraction overflows; count >= 3 keeps such windows out
+    far = np.float32(np.finfo(np.float32).max)
+    hi = cv2.dilate(np.where(support, inv, 0.0).astype(np.float32), kernel)
+    lo = cv2.erode(np.where(support, inv, far).astype(np.float32), kernel)
+    least = cv2.erode(np.where(support, conf, far).astype(np.float32), kernel)
+    agree = (hi - lo) <= tolerance * lo
+    filled = candidate & (count >= 3) & (den > 0) & (lo > 0) & agree
+    fill_value = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
+    cap = 0.5 * float(conf[support].max()) if support.any() else 0.0
+    inv_out = np.where(filled, fill_value, inv).astype(np.float32)
+    conf_out = np.where(filled, np.minimum(least, cap), conf).astype(np.float32)
+    return inv_out, conf_out, filled
 
 
 def coarse_window(window: int) -> int:

@@ -49,6 +49,7 @@ from priorbake.models.planesweep.cost import (
     band_winner,
     coarse_size,
     coarse_window,
+    fill_holes,
     neighbour_groups,
     normalised_grey,
     peak_values,
@@ -59,6 +60,10 @@ from priorbake.scene.images import LoadedImage
 from priorbake.scene.types import Scene, View
 
 __all__ = [
+    "FILL_HOLES_DEFAULT",
+    "FILL_MAX_AREA",
+    "FILL_RADIUS",
+    "FILL_TOLERANCE",
     "PlaneSweepModel",
     "depth_range_from_cameras",
     "depth_range_from_points",
@@ -131,6 +136,16 @@ def depth_range_from_cameras(
     z = float(cam_from_world[index, 2, :3] @ target + cam_from_world[index, 2, 3])
     z = max(z, float(dist[index]) * 0.25, 1e-6)
     return max(z - extent, 0.25 * z), z + extent
+
+
+#: Hole filling (``fill_holes``): the support window's half width in pixels ...
+FILL_RADIUS = 2
+#: ... the largest NaN hole filled, in pixels of the working size ...
+FILL_MAX_AREA = 16
+#: ... the largest relative spread of the support's inverse depths (one surface) ...
+FILL_TOLERANCE = 0.02
+#: ... and whether the model fills by default (see the README's plane-sweep figures).
+FILL_HOLES_DEFAULT = False
 
 
 #: Beyond the nearest neighbours, a view is kept while the angle between its
@@ -244,6 +259,12 @@ class PlaneSweepModel(PriorModel):
         band: planes on either side of the coarse winner the fine level
             evaluates at every pixel (1: the winner and its two neighbours,
             enough for the parabola).
+        fill_holes: fill NaN holes of at most :data:`FILL_MAX_AREA` pixels
+            whose support within :data:`FILL_RADIUS` pixels lies on one surface
+            (inverse depths within :data:`FILL_TOLERANCE`), with a confidence
+            no higher than the support's and at most half the view's largest
+            (normalised: <= 0.5, never counted as confident); see
+            :func:`~priorbake.models.planesweep.cost.fill_holes`.
     """
 
     name = "planesweep"
@@ -265,6 +286,7 @@ class PlaneSweepModel(PriorModel):
         smooth_range: float = 0.08,
         coarse_to_fine: bool = True,
         band: int = 1,
+        fill_holes: bool = FILL_HOLES_DEFAULT,
     ):
         if int(num_planes) < 3:
             raise InputError(f"--num-planes: need at least 3 planes, got {num_planes}")
@@ -301,6 +323,7 @@ class PlaneSweepModel(PriorModel):
         self.smooth_range = float(smooth_range)
         self.coarse_to_fine = bool(coarse_to_fine)
         self.band = int(band)
+        self.fill_holes = bool(fill_holes)
 
     # ------------------------------------------------------------------ contract
 
@@ -343,6 +366,15 @@ class PlaneSweepModel(PriorModel):
             "confidence": "peak NCC x margin over the best plane outside the peak",
             "coarse_to_fine": self.coarse_to_fine,
             "band": self.band,
+            "fill_holes": self.fill_holes,
+            "hole_filling": (
+                f"NaN holes of <= {FILL_MAX_AREA} pixels off the border whose valid pixels within "
+                f"{FILL_RADIUS} pixels agree within {FILL_TOLERANCE:g} relative inverse depth: "
+                "their confidence-weighted mean; confidence min(their least, half the view's "
+                "largest), so filled pixels normalise to <= 0.5"
+                if self.fill_holes
+                else "none"
+            ),
             "levels": (
                 "coarse: all planes at half the working size (area downsampled, NCC window "
                 f"{coarse_window(self.window)}, normalisation window {(self.window + _NORM_EXTRA) // 2}); "
@@ -490,6 +522,10 @@ class PlaneSweepModel(PriorModel):
         if self.smooth > 0:
             inv = smooth_inverse_depth(
                 inv, conf, self.smooth, relative=self.smooth_range, step=_SMOOTH_STEP
+            )
+        if self.fill_holes:
+            inv, conf, _ = fill_holes(
+                inv, conf, radius=FILL_RADIUS, max_area=FILL_MAX_AREA, tolerance=FILL_TOLERANCE
             )
         with np.errstate(divide="ignore", invalid="ignore"):
             depth = np.where(inv > 0, 1.0 / inv, np.nan).astype(np.float32)
