@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -156,6 +157,22 @@ def _cli(args, cwd):
     )
 
 
+def _wait_for_mapping(proc: subprocess.Popen, name: str, timeout: float = 30.0) -> None:
+    """Wait until a shared object whose path contains ``name`` is mapped into ``proc``."""
+    deadline = time.monotonic() + timeout
+    maps = Path(f"/proc/{proc.pid}/maps")
+    while time.monotonic() < deadline:
+        try:
+            if name in maps.read_text():
+                return
+        except OSError:
+            pass
+        if proc.poll() is not None:
+            pytest.fail(f"the command ended before it loaded {name}: {proc.stderr.read()}")
+        time.sleep(0.002)
+    pytest.fail(f"{name} not loaded after {timeout} s")
+
+
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_in_the_first_instant_is_one_line(tmp_path, sig, code):
     # The imports and the scene's loading, long before the bake. (The interpreter's
@@ -163,7 +180,10 @@ def test_a_signal_in_the_first_instant_is_one_line(tmp_path, sig, code):
     write_colmap_scene(tmp_path / "data" / "dtu" / "scan1", n_views=3, size=(32, 24), n_points=50)
     conv_standin(tmp_path / "slow.onnx", width=16, layers=2)
     proc = _cli([*RUN, "--data-root", "data", "--weights", "slow.onnx"], tmp_path)
-    time.sleep(0.5)
+    # Not a fixed delay: on a loaded machine 0.5 s can still be the interpreter's
+    # start-up. numpy's extension appears in the process's maps while the command
+    # line is being imported, after the entry point's handlers are in place.
+    _wait_for_mapping(proc, "_multiarray_umath")
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == code, err
