@@ -167,8 +167,12 @@ def run(
                 undistort=undistort,
                 options=options,
             )
-            bad = {"--force": force, "--confidence consistency": confidence_mode != "model"}
-            return run_units(request, bad, scaleout, dry_run=dry_run)
+            return run_units(
+                request,
+                {"--force": force},
+                {**scaleout, "confidence": confidence_mode},
+                dry_run=dry_run,
+            )
         loaded = load_scene(scenes[0], data_root, split=split, undistort=undistort)
         model = models.enter_context(
             load_model(model_name, weights=weights, device=device, spec=spec, options=options)

@@ -139,6 +139,20 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
                 f"{flag} applies to a serial bake of one scene; drop it for a bake over work units"
             )
     shard = parse_shard(opts["shard"]) if opts["shard"] else None
+    consistency = opts.get("confidence") == "consistency"
+    if consistency:
+        from priorbake.cache.remote import is_remote
+
+        if is_remote(request.cache_dir):
+            raise InputError(
+                "--confidence consistency: the consistency confidence is derived into a local "
+                "--cache-dir only; bake into a local folder, or drop the option"
+            )
+        if opts["executor"] == "slurm" and opts["no_wait"]:
+            raise InputError(
+                "--confidence consistency waits for the bake to end: drop --no-wait, or run "
+                "`priorbake confidence` on each store once its shards have ended"
+            )
     units = plan_bake(request)
     mine = select_shard(units, shard)
     if dry_run:
@@ -167,6 +181,13 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
         )
         for line in report:
             out.print(escape(line))
+        if consistency:
+            from priorbake.distributed.local import store_progress
+
+            progress_now = store_progress(units)
+            _derive_consistency(
+                [t for t, info in progress_now.items() if info["status"] == "complete"]
+            )
         return
     total = sum(len(u.write) for u in mine)
     results = []
@@ -205,8 +226,20 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
         out.print(
             escape(f"  {location} {prior}: {info['done']}/{info['total']} done, {info['status']}")
         )
-    if shard is not None and not finished:
+    if shard is not None and not mine:
+        from priorbake.distributed.local import store_progress
+
+        out.print("  this shard had no units (the bake has fewer units than shards)")
+        for (location, prior), info in store_progress(units).items():
+            out.print(
+                escape(
+                    f"  {location} {prior}: {info['done']}/{info['total']} done, {info['status']}"
+                )
+            )
+    elif shard is not None and not finished:
         out.print("  other shards still to run: the last shard to end finishes each store")
+    if consistency:
+        _derive_consistency([t for t, info in finished.items() if info["status"] == "complete"])
     for view, why in failed.items():
         out.print(escape(f"  failed {view}: {why}"))
     if failed:
@@ -214,6 +247,21 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
             f"{len(failed)} views failed (listed above; the others are written): fix the cause "
             f"and rerun to retry them",
             list(failed),
+        )
+
+
+def _derive_consistency(targets: list[tuple[str, str]]) -> None:
+    """The consistency confidence of each complete (store, prior), here on the driver: it
+    reads every view's depth, so it runs once the store's last unit has ended."""
+    from priorbake.derive.consistency import compute_consistency
+
+    for location, prior in targets:
+        derived = compute_consistency(location, prior)
+        out.print(
+            escape(
+                f"  {location} {prior}: consistency confidence in prior '{derived.target}' "
+                f"({derived.written} views written)"
+            )
         )
 
 

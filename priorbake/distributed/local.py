@@ -8,7 +8,7 @@ from priorbake.distributed.plan import BakeRequest
 from priorbake.distributed.units import WorkUnit
 from priorbake.distributed.worker import UnitResult, UnitRunner, finish
 
-__all__ = ["finish_done", "run_local"]
+__all__ = ["finish_done", "run_local", "store_progress"]
 
 
 def run_local(
@@ -51,3 +51,26 @@ def finish_done(units: list[WorkUnit], *, always: bool = False) -> dict[tuple[st
                 continue
         finished[(location, prior)] = finish(location, prior)
     return finished
+
+
+def store_progress(units: list[WorkUnit]) -> dict[tuple[str, str], dict]:
+    """``{"done", "total", "status"}`` of each (store, prior) of ``units``, read, not finished.
+
+    ``status``: ``complete`` when every view is done, ``partial`` when some are,
+    ``not started`` when the store or the prior group does not exist yet.
+    """
+    from priorbake.cache.remote import join, read_text
+    from priorbake.cache.store import open_group, read_flags
+
+    progress = {}
+    for location, prior in sorted({(u.store, u.prior) for u in units}):
+        total = len(next(u.names for u in units if u.store == location))
+        info = {"done": 0, "total": total, "status": "not started"}
+        if read_text(join(location, "zarr.json")) is not None:
+            priors = open_group(location, "r", consolidated=False).get("priors")
+            if priors is not None and prior in priors:
+                done = read_flags(priors[prior]["done"])
+                info["done"] = int(done.sum())
+                info["status"] = "complete" if bool(done.all()) else "partial"
+        progress[(location, prior)] = info
+    return progress

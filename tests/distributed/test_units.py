@@ -4,24 +4,27 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zarr
 from click.testing import CliRunner
 
 from priorbake.cache.reader import open_cache
 from priorbake.cache.shared import SharedStore
 from priorbake.cli import main
+from priorbake.derive.consistency import compute_consistency
 from priorbake.distributed.local import finish_done, run_local
 from priorbake.distributed.plan import BakeRequest, plan_bake
 from priorbake.distributed.units import parse_shard, select_shard
 from priorbake.errors import CacheLockedError, InputError
 from priorbake.models.vggt.windows import plan_windows
 from priorbake.scene import expand_scenes, load_scene
-from tests.distributed.conftest import SCENES, assert_stores_equal, model_options
+from tests.distributed.conftest import SCENES, array_paths, assert_stores_equal, model_options
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -310,3 +313,109 @@ def test_dry_run_over_units_writes_nothing(dataset, tmp_path):
         "dtu/scan2",
     ]
     assert not list(tmp_path.iterdir())
+
+
+def test_a_shard_without_units_says_so(dataset, tmp_path):
+    def run_shard(k: int):
+        return CliRunner().invoke(
+            main,
+            [
+                "run",
+                "--model",
+                "depth-anything-v2",
+                "--scene",
+                "dtu/scan1",
+                "--data-root",
+                str(dataset["data"]),
+                "--cache-dir",
+                str(tmp_path),
+                "--weights",
+                str(dataset["weights"]["depth-anything-v2"]),
+                "--shard",
+                f"{k}/2",
+            ],
+        )
+
+    store = tmp_path / "dtu" / "scan1.zarr"
+    empty = run_shard(2)  # before shard 1 ran: nothing of the store exists
+    assert empty.exit_code == 0, empty.output
+    assert empty.output.splitlines()[-2:] == [
+        "  this shard had no units (the bake has fewer units than shards)",
+        f"  {store} depth-anything-v2: 0/6 done, not started",
+    ]
+    assert run_shard(1).exit_code == 0
+    empty = run_shard(2)
+    assert empty.exit_code == 0, empty.output
+    assert "other shards still to run" not in empty.output
+    assert empty.output.splitlines()[-2:] == [
+        "  this shard had no units (the bake has fewer units than shards)",
+        f"  {store} depth-anything-v2: 6/6 done, complete",
+    ]
+
+
+def test_consistency_confidence_over_units_equals_serial(dataset, serial_stores, tmp_path):
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            "--model",
+            "depth-anything-v2",
+            "--scene",
+            "dtu/scan1",
+            "--data-root",
+            str(dataset["data"]),
+            "--cache-dir",
+            str(tmp_path / "units"),
+            "--weights",
+            str(dataset["weights"]["depth-anything-v2"]),
+            "--shard",
+            "1/1",
+            "--confidence",
+            "consistency",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    store = tmp_path / "units" / "dtu" / "scan1.zarr"
+    assert result.output.splitlines()[-1] == (
+        f"  {store} depth-anything-v2: consistency confidence in prior "
+        f"'depth-anything-v2+consistency' (6 views written)"
+    )
+    serial = tmp_path / "serial.zarr"  # a copy: the session's serial store stays as baked
+    shutil.copytree(serial_stores[("depth-anything-v2", "dtu/scan1")], serial)
+    compute_consistency(serial, "depth-anything-v2")
+    name = "priors/depth-anything-v2+consistency"
+    got = array_paths(zarr.open_group(str(store / name), mode="r"))
+    want = array_paths(zarr.open_group(str(serial / name), mode="r"))
+    assert sorted(got) == sorted(want)
+    for key, array in want.items():
+        np.testing.assert_array_equal(np.asarray(got[key][...]), np.asarray(array[...]), key)
+
+    def parameters(location):
+        derived = open_cache(location).prior("depth-anything-v2+consistency").attrs["confidence"]
+        return {k: v for k, v in derived["derived"].items() if k != "source_updated"}  # a time
+
+    assert parameters(store) == parameters(serial)
+
+
+def test_consistency_over_units_needs_a_local_cache(dataset):
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            "--model",
+            "depth-anything-v2",
+            "--scene",
+            "dtu/scan1",
+            "--data-root",
+            str(dataset["data"]),
+            "--cache-dir",
+            "s3://bucket/priors",
+            "--confidence",
+            "consistency",
+        ],
+    )
+    assert result.exit_code == 2
+    assert result.output.splitlines()[-1] == (
+        "Error: --confidence consistency: the consistency confidence is derived into a local "
+        "--cache-dir only; bake into a local folder, or drop the option"
+    )
