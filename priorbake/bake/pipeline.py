@@ -21,6 +21,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -34,6 +35,7 @@ from priorbake.bake.align import (
     finish_view,
 )
 from priorbake.bake.provenance import image_digests, scene_digests
+from priorbake.bake.seams import THUMB, context_slots, relative_difference, thumbnail, window_attrs
 from priorbake.cache.writer import CacheWriter, PriorWriter
 from priorbake.errors import InputError
 from priorbake.geometry.confidence import normalize_confidence
@@ -179,22 +181,6 @@ def _load(view: View, size: tuple[int, int]) -> LoadedImage:
     return LoadedImage(rgb=np.clip(rgb, 0.0, 1.0), mask=mask)
 
 
-#: Longest side of the depth thumbnails that the seam check compares.
-_THUMB = 96
-
-
-def _thumbnail(depth: np.ndarray, side: int = _THUMB) -> np.ndarray:
-    step = max(1, -(-max(depth.shape) // side))
-    return np.ascontiguousarray(depth[step // 2 :: step, step // 2 :: step], dtype=np.float32)
-
-
-def _relative_difference(other: np.ndarray, written: np.ndarray) -> float | None:
-    ok = np.isfinite(other) & np.isfinite(written) & (written > 0)
-    if ok.sum() < 16:
-        return None
-    return float(np.median(np.abs(other[ok] - written[ok]) / written[ok]))
-
-
 class _ContextCheck:
     """How much a view's aligned depth from a pass where it was context differs
     from the depth written from its own pass: the seams between windows.
@@ -207,25 +193,19 @@ class _ContextCheck:
     """
 
     def __init__(self, batches: list[Batch], prior: PriorWriter, written: np.ndarray):
-        self.slots: dict[int, list[int]] = {}
-        for k, b in enumerate(batches):
-            for j in b.run:
-                if j not in b.write:
-                    self.slots.setdefault(j, []).append(k)
+        self.slots = context_slots(batches)
         self.context_views = set(self.slots)
         self.pass_index = {id(b): k for k, b in enumerate(batches)}
         width = max(len(v) for v in self.slots.values())
         self.values = prior.rows("context_disagreement", (width,), "float64")
-        self.pending = prior.rows("context_depth", (width, _THUMB, _THUMB), "float32")
+        self.pending = prior.rows("context_depth", (width, THUMB, THUMB), "float32")
         self.prior = prior
         self.written = written.copy()  # views whose own depth is in the store
         self.thumbs: dict[int, np.ndarray | None] = {}
 
     def _own(self, i: int) -> np.ndarray | None:
         if i not in self.thumbs:
-            self.thumbs[i] = (
-                _thumbnail(self.prior.read_map("depth", i)) if self.written[i] else None
-            )
+            self.thumbs[i] = thumbnail(self.prior.read_map("depth", i)) if self.written[i] else None
         return self.thumbs[i]
 
     def _record(self, i: int, slot: int, value: float | None) -> None:
@@ -238,7 +218,7 @@ class _ContextCheck:
         self.written[i] = True
         if i not in self.context_views:
             return
-        self.thumbs[i] = None if depth is None else _thumbnail(depth)
+        self.thumbs[i] = None if depth is None else thumbnail(depth)
         pending = np.array(self.pending.read(i))
         waiting = [s for s in range(len(self.slots[i])) if np.isfinite(pending[s]).any()]
         own = self.thumbs[i]
@@ -246,15 +226,15 @@ class _ContextCheck:
             return
         h, w = own.shape
         for s in waiting:
-            self._record(i, s, _relative_difference(pending[s, :h, :w], own))
+            self._record(i, s, relative_difference(pending[s, :h, :w], own))
         self.pending.clear(i)
 
     def context(self, i: int, batch: Batch, depth: np.ndarray) -> None:
         slot = self.slots[i].index(self.pass_index[id(batch)])
-        thumb = _thumbnail(depth)
+        thumb = thumbnail(depth)
         own = self._own(i)
         if own is not None:
-            self._record(i, slot, _relative_difference(thumb, own))
+            self._record(i, slot, relative_difference(thumb, own))
         elif not self.written[i]:
             pending = np.array(self.pending.read(i))
             pending[slot] = np.nan
@@ -281,7 +261,7 @@ class _Writer(threading.Thread):
         self.inbox: queue.Queue = queue.Queue(maxsize=1)
         self.error: BaseException | None = None
         self.image_digests: np.ndarray = np.zeros((len(scene.views), 32), np.uint8)
-        self.seams: _ContextCheck | None = None
+        self.seams: Any = None  # a _ContextCheck, or a unit's UnitSeams
 
     def run(self) -> None:
         _lower_priority()
@@ -606,7 +586,9 @@ def _finish_attrs(prior: PriorWriter, model: PriorModel, writer: _Writer) -> Non
     """The prior's summary attributes, derived from its per-view arrays alone."""
     update = summary_attrs(prior)
     if writer.seams is not None:
-        update["windows"] = _window_attrs(writer.seams, prior.names)
+        update["windows"] = window_attrs(
+            writer.seams.context_views, writer.seams.values.read, prior.names
+        )
     prior.update_attrs(update)
 
 
@@ -670,25 +652,6 @@ def summary_attrs(prior: PriorWriter) -> dict:
     return {"depth": depth, "normal": normal}
 
 
-def _window_attrs(seams: _ContextCheck, names: list[str]) -> dict:
-    views = {}
-    for i in sorted(seams.context_views):
-        row = np.asarray(seams.values.read(i), dtype=np.float64)
-        row = row[np.isfinite(row)]
-        if row.size:
-            views[names[i]] = float(np.median(row))
-    values = np.array(list(views.values()), dtype=np.float64)
-    return {
-        "context_views": len(seams.context_views),
-        "context_disagreement": {
-            "metric": "median over pixels of |depth as context - depth as written| / depth as written",
-            "views": views,
-            "median": float(np.median(values)) if values.size else None,
-            "max": float(values.max()) if values.size else None,
-        },
-    }
-
-
 def bake_passes(
     original: Scene,
     scene: Scene,
@@ -699,6 +662,7 @@ def bake_passes(
     *,
     prefetch: int = 1,
     progress: Callable[[int], None] | None = None,
+    seams=None,
 ) -> None:
     """Run some passes and write their views through ``prior``, as :func:`bake` does.
 
@@ -708,9 +672,11 @@ def bake_passes(
     once. ``todo`` holds (pass, views of it to write). ``summary`` gains the
     written count, failures, alignment methods and time in the model; each
     view's state (alignment method, normals' source, image digest) goes to
-    ``prior.write_view``.
+    ``prior.write_view``. ``seams`` (a :class:`priorbake.bake.seams.UnitSeams`)
+    gains the context depths of the passes' aligned context views.
     """
     writer = _Writer(scene, model, prior, summary, progress)
+    writer.seams = seams
     # Only the views written here are hashed (a unit of a 50,000-view scene reads its own images).
     mine = sorted({i for _, write in todo for i in write})
     writer.image_digests = np.zeros((len(scene.views), 32), dtype=np.uint8)

@@ -94,12 +94,14 @@ def _creation_lock(location):
         lock.release()
 
 
-def _state_arrays(prior: PriorWriter) -> None:
+def _state_arrays(prior: PriorWriter, rows: dict | None = None) -> None:
     """The per-view state arrays every written view fills, made with the group: units
-    must not race to create them."""
+    must not race to create them. ``rows``: more state arrays of rows, key -> (shape, dtype)."""
     prior._state_array("method", "")
     prior._state_array("normal_source", "")
     prior.rows("image_sha256", (32,), "uint8")
+    for key, (shape, dtype) in sorted((rows or {}).items()):
+        prior.rows(key, tuple(shape), dtype)
 
 
 def _made(priors, name: str) -> bool:
@@ -247,9 +249,18 @@ class SharedStore:
             )
 
     def prior(
-        self, name: str, attrs: dict, *, has_depth: bool = True, has_confidence: bool = False
+        self,
+        name: str,
+        attrs: dict,
+        *,
+        has_depth: bool = True,
+        has_confidence: bool = False,
+        rows: dict | None = None,
     ) -> PriorWriter:
-        """The prior group ``name``, created (once, under the creation lock) if absent."""
+        """The prior group ``name``, created (once, under the creation lock) if absent.
+
+        ``rows``: state arrays of rows made with the group, key -> (row shape, dtype).
+        """
         if self.info is None:
             self.open()
         priors = self._opened().group["priors"]
@@ -265,7 +276,7 @@ class SharedStore:
         if not _made(priors, name):
             if remote.is_remote(self.location):
                 group = open_group(self.location, "r+", consolidated=False)
-                self._create_prior(group["priors"], name, attrs, has_depth, has_confidence)
+                self._create_prior(group["priors"], name, attrs, has_depth, has_confidence, rows)
             else:
                 writer = self._cache_writer()
                 try:
@@ -273,7 +284,7 @@ class SharedStore:
                         made = writer.prior(
                             name, attrs, has_depth=has_depth, has_confidence=has_confidence
                         )
-                        _state_arrays(made)
+                        _state_arrays(made, rows)
                 finally:
                     writer.__exit__(None, None, None)
             self.open()
@@ -287,7 +298,7 @@ class SharedStore:
             )
         return PriorWriter(self._opened(), priors[name])
 
-    def _create_prior(self, priors, name, attrs, has_depth, has_confidence) -> None:
+    def _create_prior(self, priors, name, attrs, has_depth, has_confidence, rows) -> None:
         full = new_prior_attrs(attrs, prior_array_names(has_depth, has_confidence))
         where = remote.join(self.location, "priors", name)
         read_element("prior", stamp("prior", full), where)  # validated before anything is made
@@ -297,7 +308,7 @@ class SharedStore:
         group.require_group("state")
         write_attrs("prior", group, full, where)
         root = open_group(self.location, "r+", consolidated=False)
-        _state_arrays(PriorWriter(_StoreInfo(self.location, root), group))
+        _state_arrays(PriorWriter(_StoreInfo(self.location, root), group), rows)
 
     @contextmanager
     def unit_lock(self, prior: str, unit: str):

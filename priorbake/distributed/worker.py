@@ -19,12 +19,14 @@ from priorbake.bake.pipeline import (
     summary_attrs,
 )
 from priorbake.bake.provenance import scene_digests
+from priorbake.bake.seams import THUMB, UnitSeams, context_slots, finish_seams
 from priorbake.cache.remote import Location
-from priorbake.cache.shared import SharedStore, finish_prior
+from priorbake.cache.shared import SharedStore, finish_prior, read_unit_records
 from priorbake.cache.writer import PriorWriter
 from priorbake.distributed.plan import BakeRequest
 from priorbake.distributed.units import WorkUnit, units_for_scene
 from priorbake.errors import InputError
+from priorbake.models.base import DepthKind
 from priorbake.scene.types import Scene
 
 __all__ = ["UnitResult", "UnitRunner", "finish", "finish_stores"]
@@ -121,9 +123,29 @@ class UnitRunner:
                 prior_attrs(model),
                 has_depth=model.depth_kind != "none",
                 has_confidence=model.has_confidence,
+                rows=self._seam_rows(),
             )
             self._stores = {key: (store, prior)}  # one scene at a time is enough
         return self._stores[key]
+
+    def _plan(self) -> list:
+        return [b for u in self._units for b in u.passes]
+
+    def _measures_seams(self) -> bool:
+        """As a serial bake: passes with context views of a model whose depth is aligned."""
+        return self.model.depth_kind not in (DepthKind.SCENE, DepthKind.NONE) and any(
+            set(b.run) - set(b.write) for b in self._plan()
+        )
+
+    def _seam_rows(self) -> dict:
+        """The seam state arrays, as a serial bake of the plan makes them."""
+        if not self._measures_seams():
+            return {}
+        width = max(len(s) for s in context_slots(self._plan()).values())
+        return {
+            "context_disagreement": ((width,), "float64"),
+            "context_depth": ((width, THUMB, THUMB), "float32"),
+        }
 
     def _check_unit(self, unit: WorkUnit, scene) -> WorkUnit:
         """The unit as this worker plans it; a different plan is refused, not written."""
@@ -153,7 +175,7 @@ class UnitRunner:
         """
         started = time.perf_counter()
         original, scene = self._load(unit.scene)
-        self._check_unit(unit, scene)
+        mine = self._check_unit(unit, scene)
         store, prior = self._writer(unit, scene)
         result = UnitResult(unit.key, unit.store, unit.prior)
         with store.unit_lock(unit.prior, unit.key):
@@ -164,12 +186,23 @@ class UnitRunner:
                 return result
             summary = BakeSummary(Path(unit.store), unit.prior, self.model.name, len(unit.write))
             sink = _UnitPrior(prior)
-            todo = [(b, list(b.write)) for b in unit.passes]
-            bake_passes(original, scene, self.model, sink, todo, summary, progress=progress)
+            # This worker's own pass objects: the seams know passes by identity.
+            todo = [(b, list(b.write)) for b in mine.passes]
+            seams = UnitSeams(self._plan(), prior.names) if self._measures_seams() else None
+            bake_passes(
+                original, scene, self.model, sink, todo, summary, progress=progress, seams=seams
+            )
+            seam_record = {}
+            if seams is not None:
+                seam_record = {
+                    "context": seams.entries,
+                    "context_views": seams.context_views(mine.passes),
+                }
             store.write_record(
                 unit.prior,
                 unit.key,
                 {
+                    **seam_record,
                     "unit": unit.key,
                     "write": [scene.views[i].name for i in unit.write],
                     "methods": dict(sorted(summary.methods.items())),
@@ -191,7 +224,11 @@ class UnitRunner:
 def finish(location: Location, prior: str) -> dict:
     """The finishing step of one prior group of a store: status, failures, and the summary
     attributes derived from the arrays exactly as a serial bake derives them."""
-    return finish_prior(location, prior, derive=summary_attrs)
+
+    def derive(group) -> dict:
+        return {**summary_attrs(group), **finish_seams(group, read_unit_records(location, prior))}
+
+    return finish_prior(location, prior, derive=derive)
 
 
 def finish_stores(units: list[WorkUnit]) -> dict[tuple[str, str], dict]:

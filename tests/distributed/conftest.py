@@ -79,18 +79,16 @@ def array_paths(group: zarr.Group, prefix: str = "") -> dict[str, zarr.Array]:
     return out
 
 
-#: Serial-only arrays: the windows' context-disagreement diagnostics (seams between
-#: passes of different units are not measured over units; see README "Scaling out").
-SERIAL_ONLY = ("state/context_depth", "state/context_disagreement")
-
-
 def assert_stores_equal(actual, expected) -> None:
-    """Every array of ``expected`` (but :data:`SERIAL_ONLY`) is in ``actual`` with the same
-    dtype, shape and values, and ``actual`` has no other."""
+    """Every array of ``expected`` is in ``actual`` with the same dtype, shape and values,
+    ``actual`` has no other, and each prior's ``windows`` attribute (the seams) is the same."""
     a = zarr.open_group(str(actual) if isinstance(actual, Path) else actual, mode="r")
     e = zarr.open_group(str(expected), mode="r")
     arrays_a = array_paths(a)
-    arrays_e = {k: v for k, v in array_paths(e).items() if not k.endswith(SERIAL_ONLY)}
+    arrays_e = array_paths(e)
+    for name, group in e["priors"].members():
+        want = group.attrs["priorbake_prior"].get("windows")
+        assert a["priors"][name].attrs["priorbake_prior"].get("windows") == want, name
     assert sorted(arrays_a) == sorted(arrays_e)
     for key, want in arrays_e.items():
         got = arrays_a[key]
