@@ -36,7 +36,8 @@ from priorbake.bake.align import (
 )
 from priorbake.bake.provenance import image_digests, scene_digests
 from priorbake.bake.seams import THUMB, context_slots, relative_difference, thumbnail, window_attrs
-from priorbake.cache.writer import CacheWriter, PriorWriter
+from priorbake.cache.prior_writer import PriorWriter
+from priorbake.cache.writer import CacheWriter
 from priorbake.errors import InputError
 from priorbake.geometry.confidence import normalize_confidence
 from priorbake.geometry.resample import scale_intrinsics

@@ -35,19 +35,19 @@ from typing import Any
 import numpy as np
 
 from priorbake.cache import remote
-from priorbake.cache.lock import StoreLock
-from priorbake.cache.store import consolidate, create_array, open_group, read_flags
-from priorbake.cache.versions import read_element, stamp
-from priorbake.cache.writer import (
+from priorbake.cache.groups import (
     PROVENANCE_KEYS,
-    CacheWriter,
-    PriorWriter,
     create_prior_arrays,
     new_prior_attrs,
     prior_array_names,
     scene_attrs,
     write_attrs,
 )
+from priorbake.cache.lock import StoreLock
+from priorbake.cache.prior_writer import PriorWriter
+from priorbake.cache.store import consolidate, create_array, open_group, read_flags
+from priorbake.cache.versions import read_element, stamp
+from priorbake.cache.writer import CacheWriter
 from priorbake.errors import CacheLockedError, InputError
 from priorbake.scene.types import Scene
 

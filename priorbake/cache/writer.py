@@ -23,144 +23,34 @@ import ctypes
 import errno
 import os
 import shutil
-from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from priorbake.cache import remote
-from priorbake.cache.integrity import camera_problems, complete_done_views, damaged_views
-from priorbake.cache.layout import ARRAY_DTYPES
+from priorbake.cache.groups import (
+    PROVENANCE_KEYS,
+    STAGING,
+    create_prior_arrays,
+    new_prior_attrs,
+    now_utc,
+    prior_array_names,
+    scene_attrs,
+    write_attrs,
+)
+from priorbake.cache.integrity import camera_problems, complete_done_views
 from priorbake.cache.lock import StoreLock
-from priorbake.cache.remote import Location
+from priorbake.cache.prior_writer import PriorWriter
 from priorbake.cache.store import (
-    ChunkReader,
-    ChunkWriter,
-    compressors,
     consolidate,
     create_array,
     open_group,
-    read_flags,
 )
-from priorbake.cache.versions import ATTRS_KEY, migrate_store, read_element, stamp
-from priorbake.errors import InputError, ShapeError
+from priorbake.cache.versions import migrate_store, read_element, stamp
+from priorbake.errors import InputError
 from priorbake.scene.types import Scene
 
-__all__ = [
-    "FAILURE_CODES",
-    "PROVENANCE_KEYS",
-    "STAGING",
-    "CacheWriter",
-    "PriorStore",
-    "PriorWriter",
-    "create_prior_arrays",
-    "migrate",
-    "new_prior_attrs",
-    "prior_array_names",
-    "scene_attrs",
-    "write_attrs",
-]
-
-#: Attributes that must match for views to share one prior group.
-PROVENANCE_KEYS = ("model", "weights", "preprocess", "options", "outputs")
-#: Where stores, new prior groups and --force rebakes are built before their commit.
-STAGING = ".staging"
-#: ``state/failure_code`` of a view: why it is not done.
-FAILURE_CODES = {"none": 0, "prediction": 1, "image": 2, "damaged": 3, "input_changed": 4}
-#: dtype and fill value of the per-view state arrays priorbake itself writes.
-_STATE: dict[str, tuple[Any, Any]] = {
-    "method": (str, ""),
-    "normal_source": (str, ""),
-    "failure": (str, ""),
-    "failure_code": ("uint8", 0),
-}
-
-
-def scene_attrs(scene: Scene, scale: float, extra: dict) -> dict:
-    """The root's ``scene`` attributes of a store baked from ``scene`` at ``scale``."""
-    return {
-        "id": scene.id,
-        "layout": scene.layout,
-        "source": str(scene.root),
-        "image_dir": str(scene.image_dir),
-        "images_digest": scene.images_digest(),
-        "num_views": len(scene.views),
-        "scale": scale,
-        "split": scene.split,
-        "has_sparse": scene.has_sparse,
-        **extra,
-    }
-
-
-def prior_array_names(has_depth: bool, has_confidence: bool) -> list[str]:
-    """The arrays of a new prior group, sorted: what a model gives decides which."""
-    arrays = ["normal", "alignment", "done"]
-    if has_depth:
-        arrays = ["depth", "depth_model", "alignment_method", *arrays]
-    if has_confidence:
-        arrays += ["confidence", "confidence_raw"]
-    return sorted(arrays)
-
-
-def new_prior_attrs(attrs: dict, arrays: list[str]) -> dict:
-    """A new prior group's ``priorbake_prior`` attributes: the model's, its arrays, partial."""
-    now = _now()
-    return {**attrs, "arrays": arrays, "status": "partial", "failed": {}, "created": now,
-            "updated": now}  # fmt: skip
-
-
-def create_prior_arrays(
-    group, arrays: list[str], sizes: np.ndarray, *, overwrite: bool = False
-) -> None:
-    """Create a prior group's arrays (one view per chunk, padded to the largest view) and the
-    state arrays every rerun expects from the start.
-
-    Args:
-        group: the zarr group of the prior.
-        arrays: from :func:`prior_array_names`.
-        sizes: (V, 2) int (width, height) of the views.
-        overwrite: replace arrays that exist (what a creator that died part way left).
-    """
-    n = len(sizes)
-    width, height = int(sizes[:, 0].max()), int(sizes[:, 1].max())
-    shape: tuple[int, ...]
-    chunks: tuple[int, ...]
-    for array in arrays:
-        dtype = ARRAY_DTYPES[array]
-        if array == "normal":
-            shape, chunks = (n, height, width, 3), (1, height, width, 3)
-        elif array == "alignment":
-            shape, chunks = (n, 3), (1, 3)
-        elif array in ("done", "alignment_method"):
-            shape, chunks = (n,), (1,)
-        else:
-            shape, chunks = (n, height, width), (1, height, width)
-        create_array(group, array, shape=shape, dtype=dtype, chunks=chunks,
-                     fill_value=_fill(dtype), compressors=compressors(dtype), overwrite=overwrite)  # fmt: skip
-    state = group.require_group("state")
-    for key in ("failure", "failure_code"):  # present from the start, as in any rerun
-        state_dtype, fill = _STATE[key]
-        create_array(state, key, shape=(n,), dtype=state_dtype, chunks=(1,), fill_value=fill,
-                     compressors=None if state_dtype is str else compressors(state_dtype),
-                     overwrite=overwrite)  # fmt: skip
-
-
-def _now() -> str:
-    return datetime.now(UTC).isoformat(timespec="seconds")
-
-
-def _fill(dtype: str):
-    kind = np.dtype(dtype).kind
-    return False if kind == "b" else np.nan if kind in "fc" else 0
-
-
-def write_attrs(kind: str, group, attrs: dict, where: Location) -> dict:
-    """Stamp, validate and write an element's priorbake attributes; returns what was written."""
-    stamped = stamp(kind, attrs)
-    read_element(kind, stamped, where)
-    group.attrs[ATTRS_KEY[kind]] = stamped
-    return stamped
+__all__ = ["CacheWriter", "migrate"]
 
 
 def migrate(path: str | Path) -> bool:
@@ -341,7 +231,7 @@ class CacheWriter:
         _remove(staging)
         staging.mkdir(parents=True)
         group = open_group(staging, "w")
-        now = _now()
+        now = now_utc()
         attrs = {"scene": self._scene_attrs(), "created": now, "updated": now}
         self.root_attrs = write_attrs("root", group, attrs, self.path)
         self._write_cameras(group.require_group("cameras"))
@@ -407,7 +297,7 @@ class CacheWriter:
         if self._writing:
             return
         attrs = dict(self.group.attrs["priorbake"])
-        attrs["updated"] = _now()
+        attrs["updated"] = now_utc()
         # Digests a store written before they were recorded gains now.
         attrs["scene"] = {**self.extra_scene_attrs, **attrs["scene"]}
         self.root_attrs = write_attrs("root", self.group, attrs, self.path)
@@ -542,286 +432,3 @@ class CacheWriter:
     def finish(self) -> None:
         """Consolidate metadata so readers open the store with one read."""
         consolidate(self.path)
-
-
-class PriorStore(Protocol):
-    """What :class:`PriorWriter` uses of its store: a :class:`CacheWriter`, or what
-    :mod:`priorbake.cache.shared` knows of a store that work units share."""
-
-    @property
-    def path(self) -> Location: ...
-
-    @property
-    def names(self) -> list[str]: ...
-
-    @property
-    def sizes(self) -> np.ndarray: ...
-
-    def begin_write(self) -> None: ...
-
-
-class PriorWriter:
-    """Writes the views of one prior group, and their per-view state."""
-
-    def __init__(self, cache: PriorStore, group, *, staged: Path | None = None):
-        self.cache = cache
-        self.group = group
-        self.name = group.basename or Path(str(staged)).name
-        self.staged = staged
-        self.sizes = cache.sizes
-        self.names = cache.names
-        self.arrays = set(group.attrs["priorbake_prior"]["arrays"])
-        self._chunks = {name: ChunkWriter(group[name]) for name in self.arrays}
-        self._state: dict = {}
-        self._state_writers: dict = {}
-        self._state_rows: dict = {}
-
-    @property
-    def where(self) -> Location:
-        return remote.join(self.cache.path, "priors", self.name)
-
-    @property
-    def attrs(self) -> dict:
-        return dict(self.group.attrs["priorbake_prior"])
-
-    @property
-    def done(self) -> np.ndarray:
-        return read_flags(self.group["done"])
-
-    # -- per-view state --------------------------------------------------------
-
-    def _state_array(self, key: str, value=None):
-        array = self._state.get(key)
-        if array is not None:
-            return array
-        state = self.group.require_group("state")
-        if key in state:
-            # The config is not stored with the array: a reopened one must write every
-            # chunk too, or a rerun leaves a different set of files than the first run.
-            array = state[key].with_config({"write_empty_chunks": True})
-        elif value is None:
-            return None
-        else:
-            dtype, fill = _STATE.get(key) or (
-                (str, "")
-                if isinstance(value, str)
-                else ("bool", False)
-                if isinstance(value, (bool, np.bool_))
-                else ("float64", np.nan)
-            )
-            self.cache.begin_write()
-            n = len(self.names)
-            array = create_array(
-                state,
-                key,
-                shape=(n,),
-                dtype=dtype,
-                chunks=(1,),
-                fill_value=fill,
-                compressors=None if dtype is str else compressors(str(np.dtype(dtype))),
-            )
-        self._state[key] = array
-        return array
-
-    def write_state(self, index: int, state: dict) -> None:
-        """Per-view state values (str, bool or number) into ``state/<key>`` arrays of shape (N,)."""
-        for key, value in state.items():
-            if isinstance(value, np.ndarray) and value.ndim >= 1:
-                rows = self._state_rows.get(key)
-                if rows is None:
-                    rows = self._state_rows[key] = self.rows(key, value.shape, str(value.dtype))
-                rows.write(index, value)
-                continue
-            array = self._state_array(key, value)
-            if array.dtype.kind in "TUO":
-                array[index] = str(value)
-                continue
-            writer = self._state_writers.get(key)
-            if writer is None:
-                writer = self._state_writers[key] = ChunkWriter(array)
-            writer.write(index, np.asarray(value))
-
-    def read_state(self, key: str) -> np.ndarray | None:
-        """``state/<key>`` for every view (N,), or None when no view has it."""
-        array = self._state_array(key)
-        if array is None:
-            return None
-        if array.dtype.kind in "TUO":
-            return np.asarray(array[...], dtype=object)
-        return np.asarray(array[...])
-
-    def rows(self, key: str, shape: tuple[int, ...], dtype: str) -> _Rows:
-        """A per-view state array ``state/<key>`` of shape (N, *shape), one chunk per view."""
-        state = self.group.require_group("state")
-        if key not in state:
-            self.cache.begin_write()
-            n = len(self.names)
-            create_array(
-                state,
-                key,
-                shape=(n, *shape),
-                dtype=dtype,
-                chunks=(1, *shape),
-                fill_value=_fill(dtype),
-                compressors=compressors(dtype),
-            )
-        return _Rows(state[key])
-
-    def read_rows(self, key: str) -> np.ndarray | None:
-        """A per-view state array of rows (N, ...) as stored, or None when there is none."""
-        state = self.group.require_group("state")
-        if key not in state:
-            return None
-        reader = ChunkReader(state[key], self.names)
-        return np.stack([reader.read(i) for i in range(len(self.names))])
-
-    def read_map(self, key: str, index: int) -> np.ndarray:
-        """A written map of view ``index`` at its own size, in the stored dtype."""
-        width, height = (int(s) for s in self.sizes[index])
-        return ChunkReader(self.group[key]).read(index)[:height, :width]
-
-    # -- views -------------------------------------------------------------------
-
-    def write_view(
-        self,
-        index: int,
-        *,
-        depth: np.ndarray | None = None,
-        depth_model: np.ndarray | None = None,
-        confidence: np.ndarray | None = None,
-        confidence_raw: np.ndarray | None = None,
-        normal: np.ndarray | None = None,
-        alignment: tuple[float, float, float] | np.ndarray | None = None,
-        alignment_method: int | None = None,
-        state: dict | None = None,
-        mark_done: bool = True,
-    ) -> None:
-        """Write one view's maps at its own size (h, w); they are NaN-padded to (H, W).
-
-        Maps: depth, depth_model, confidence, confidence_raw (h, w); normal (h, w, 3);
-        alignment (3,) = scale, shift, rmse; alignment_method a uint8 code
-        (bake.align.METHOD_CODES; ignored by groups written before it existed).
-        A map that is None is left as it is. ``state`` holds per-view values
-        (``{"method": "sparse"}``), written before ``done``; a view marked done has
-        its failure cleared.
-        """
-        width, height = (int(s) for s in self.sizes[index])
-        maps = {
-            "depth": depth,
-            "depth_model": depth_model,
-            "confidence": confidence,
-            "confidence_raw": confidence_raw,
-            "normal": normal,
-        }
-        checked = {}
-        for key, data in maps.items():
-            if data is None:
-                continue
-            if key not in self.arrays:
-                raise InputError(
-                    f"prior '{self.name}' has no '{key}' array (it has {sorted(self.arrays)})"
-                )
-            data = np.asarray(data)
-            expected = (height, width, 3) if key == "normal" else (height, width)
-            if data.shape != expected:
-                raise ShapeError(
-                    f"{key} of view {index} ({self.names[index]}): expected shape {expected}, got {data.shape}"
-                )
-            checked[key] = data
-        self.cache.begin_write()
-        for key, data in checked.items():
-            chunks = self._chunks[key]
-            padded = np.full(
-                chunks.chunk_shape if chunks.supported else self.group[key].shape[1:],
-                np.nan,
-                dtype=ARRAY_DTYPES[key],
-            )
-            padded[:height, :width] = data
-            chunks.write(index, padded)
-        if alignment is not None:
-            self._chunks["alignment"].write(
-                index, np.asarray(alignment, dtype=np.float64).reshape(1, 3)[0]
-            )
-        if alignment_method is not None and "alignment_method" in self.arrays:
-            self._chunks["alignment_method"].write(index, np.asarray(alignment_method, np.uint8))
-        state = dict(state or {})
-        if mark_done and self._state_array("failure") is not None:
-            state.setdefault("failure", "")
-            state.setdefault("failure_code", FAILURE_CODES["none"])
-        if state:
-            self.write_state(index, state)
-        if mark_done:
-            # Every chunk of a done view exists (a map not given is written as
-            # its fill value), so that a missing chunk is known to be damage.
-            given = set(checked)
-            given |= {"alignment"} if alignment is not None else set()
-            given |= {"alignment_method"} if alignment_method is not None else set()
-            for key, chunks in self._chunks.items():
-                if key != "done" and key not in given and chunks.supported:
-                    if not chunks.path(index).exists():
-                        chunks.write(index, np.full(chunks.chunk_shape, chunks.fill, chunks.dtype))
-            self._chunks["done"].write(index, np.ones((), dtype=bool))
-
-    def mark_failed(self, index: int, reason: str, code: str = "prediction") -> None:
-        """Record why view ``index`` has no maps; it is not done (and is retried by a rerun)."""
-        self.cache.begin_write()
-        self._chunks["done"].write(index, np.zeros((), dtype=bool))
-        self.write_state(index, {"failure": reason, "failure_code": FAILURE_CODES[code]})
-
-    def repair_damaged(self) -> list[str]:
-        """Mark the written views whose chunks fail their checksum as not done (to be baked
-        again); returns their names."""
-        version = read_element("prior", self.attrs, self.where).version
-        damaged = damaged_views(
-            self.group, self.names, decode=False, complete_views=version >= (1, 1)
-        )
-        for i, problems in sorted(damaged.items()):
-            self.mark_failed(i, problems[0], "damaged")
-        return [self.names[i] for i in sorted(damaged)]
-
-    def failed(self) -> dict[str, str]:
-        """``{view name: reason}`` of the views not done that have a failure recorded."""
-        reasons = self.read_state("failure")
-        if reasons is None:
-            return {}
-        done = self.done
-        return {self.names[i]: str(r) for i, r in enumerate(reasons) if r and not done[i]}
-
-    def update_attrs(self, update: dict) -> None:
-        self.cache.begin_write()
-        attrs = {**self.attrs, **update, "updated": _now()}
-        write_attrs("prior", self.group, attrs, self.where)
-
-    def finish(self, *, commit: bool = True) -> str:
-        """Derive ``status`` and ``failed`` from the arrays and commit a staged group
-        (unless not ``commit``: a run that stopped). Returns the status."""
-        status = "complete" if bool(self.done.all()) else "partial"
-        self.update_attrs({"status": status, "failed": self.failed()})
-        if commit and self.staged is not None:
-            # Only a CacheWriter stages a group: units of a shared store write in place.
-            assert isinstance(self.cache, CacheWriter), (
-                "a staged prior group without its CacheWriter"
-            )
-            self.group = self.cache.commit_prior(self.name, self.staged)
-            self._chunks = {name: ChunkWriter(self.group[name]) for name in self.arrays}
-            self._state, self._state_writers, self._state_rows = {}, {}, {}
-            self.staged = None
-        return status
-
-
-class _Rows:
-    """One row per view of a state array, read and written whole."""
-
-    def __init__(self, array):
-        self.array = array
-        self._writer = ChunkWriter(array)
-        self._reader = ChunkReader(array)
-
-    def write(self, index: int, data: np.ndarray) -> None:
-        self._writer.write(index, data)
-
-    def read(self, index: int) -> np.ndarray:
-        return self._reader.read(index)
-
-    def clear(self, index: int) -> None:
-        self._writer.delete(index)

@@ -20,9 +20,9 @@ from priorbake.bake.pipeline import (
 )
 from priorbake.bake.provenance import scene_digests
 from priorbake.bake.seams import THUMB, UnitSeams, context_slots, finish_seams
+from priorbake.cache.prior_writer import PriorWriter
 from priorbake.cache.remote import Location
 from priorbake.cache.shared import SharedStore, finish_prior, read_unit_records
-from priorbake.cache.writer import PriorWriter
 from priorbake.distributed.plan import BakeRequest
 from priorbake.distributed.units import WorkUnit, units_for_scene
 from priorbake.errors import InputError
