@@ -365,7 +365,7 @@ def finish_prior(
     ``status`` from the ``done`` array; ``failed`` (views not done whose last
     unit failed them) from the unit records; ``derive(prior)`` returns the rest of
     the summary from the per-view arrays (the bake's
-    :func:`priorbake.bake.pipeline.summary_attrs`, which a serial bake uses too). Then the store's metadata is consolidated. Run it once
+    :func:`priorbake.bake.summary.summary_attrs`, which a serial bake uses too). Then the store's metadata is consolidated. Run it once
     after the last unit; running it again gives the same attributes.
 
     Returns:

@@ -16,10 +16,10 @@ from priorbake.bake.pipeline import (
     bake_passes,
     prior_attrs,
     scale_scene,
-    summary_attrs,
 )
 from priorbake.bake.provenance import scene_digests
 from priorbake.bake.seams import THUMB, UnitSeams, context_slots, finish_seams
+from priorbake.bake.summary import summary_attrs
 from priorbake.cache.prior_writer import PriorWriter
 from priorbake.cache.remote import Location
 from priorbake.cache.shared import SharedStore, finish_prior, read_unit_records
