@@ -44,6 +44,7 @@ sys.path.insert(0, str(ROOT))  # run from a checkout
 import numpy as np  # noqa: E402
 import zarr  # noqa: E402
 
+from tests.support.crashes import Killed, killed_at  # noqa: E402
 from tests.support.onnx_builders import conv_standin  # noqa: E402
 from tests.support.processes import cli_process, instant  # noqa: E402
 from tests.support.scenes import write_colmap_scene  # noqa: E402
@@ -223,31 +224,6 @@ def pairs(work: Path, n: int, batch: int = 4) -> None:
 
 
 # -- 3. a crash at every step ---------------------------------------------------------
-
-
-class Killed(BaseException):
-    pass
-
-
-@contextlib.contextmanager
-def killed_at(k: int | None):
-    real = {"rename": os.rename, "replace": os.replace}
-    calls = [0]
-
-    def wrap(name):
-        def step(*args, **kwargs):
-            calls[0] += 1
-            if k is not None and calls[0] == k:
-                raise Killed
-            return real[name](*args, **kwargs)
-
-        return step
-
-    os.rename, os.replace = wrap("rename"), wrap("replace")
-    try:
-        yield calls
-    finally:
-        os.rename, os.replace = real["rename"], real["replace"]
 
 
 def steps(work: Path) -> None:

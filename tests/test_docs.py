@@ -79,14 +79,21 @@ def test_relative_links_resolve(doc):
 
 
 def test_no_tracked_file_refers_outside_the_repository():
-    if shutil.which("git") is None or not (REPO / ".git").exists():
-        pytest.skip("not a git checkout (git ls-files lists the tracked files)")
-    files = subprocess.run(
-        ["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True
-    ).stdout.split(b"\0")
+    if shutil.which("git") is not None and (REPO / ".git").exists():
+        files = subprocess.run(
+            ["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True
+        ).stdout.split(b"\0")
+        names = [f.decode() for f in files if f]
+    else:  # an unpacked source tree: every file but the ignored kinds
+        ignored = {".venv", ".git", "__pycache__", ".pytest_cache", ".ruff_cache", ".mypy_cache"}
+        names = [
+            str(p.relative_to(REPO))
+            for p in REPO.rglob("*")
+            if p.is_file() and not ignored & set(p.relative_to(REPO).parts)
+        ]
     needle = OUTSIDE.encode()
     offenders = []
-    for name in filter(None, (f.decode() for f in files)):
+    for name in names:
         path = REPO / name
         if name in ALLOWED_OUTSIDE or not path.is_file():
             continue

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -15,34 +14,9 @@ from priorbake.cache import CacheWriter, open_cache
 from priorbake.cache.lock import LOCK_NAME
 from priorbake.errors import InputError
 from tests.cache.test_cache import ATTRS, make_scene, maps_for
+from tests.support.crashes import Killed, killed_at
 
 TIMESTAMPS = {"created", "updated"}
-
-
-class Killed(BaseException):
-    """Stands for SIGKILL: nothing after it runs, and no handler catches it."""
-
-
-@contextlib.contextmanager
-def killed_at(k: int | None):
-    """Raise :class:`Killed` at the k-th file commit (os.rename / os.replace), zarr's included."""
-    real = {"rename": os.rename, "replace": os.replace}
-    calls = [0]
-
-    def wrap(name):
-        def step(*args, **kwargs):
-            calls[0] += 1
-            if k is not None and calls[0] == k:
-                raise Killed
-            return real[name](*args, **kwargs)
-
-        return step
-
-    os.rename, os.replace = wrap("rename"), wrap("replace")
-    try:
-        yield calls
-    finally:
-        os.rename, os.replace = real["rename"], real["replace"]
 
 
 def bake(path, scene, attrs=ATTRS, *, force=False, seed=0, views=None):
