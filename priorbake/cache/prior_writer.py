@@ -118,13 +118,13 @@ class PriorWriter:
                 rows.write(index, value)
                 continue
             array = self._state_array(key, value)
-            if array.dtype.kind in "TUO":
-                array[index] = str(value)
-                continue
             writer = self._state_writers.get(key)
             if writer is None:
                 writer = self._state_writers[key] = ChunkWriter(array)
-            writer.write(index, np.asarray(value))
+            if writer.strings and not writer.supported:
+                array[index] = str(value)
+            else:
+                writer.write(index, str(value) if writer.strings else np.asarray(value))
 
     def read_state(self, key: str) -> np.ndarray | None:
         """``state/<key>`` for every view (N,), or None when no view has it."""
@@ -216,13 +216,13 @@ class PriorWriter:
         self.cache.begin_write()
         for key, data in checked.items():
             chunks = self._chunks[key]
-            padded = np.full(
-                chunks.chunk_shape if chunks.supported else self.group[key].shape[1:],
-                np.nan,
-                dtype=ARRAY_DTYPES[key],
-            )
-            padded[:height, :width] = data
-            chunks.write(index, padded)
+            shape = chunks.chunk_shape if chunks.supported else self.group[key].shape[1:]
+            if data.shape != shape:
+                # A view smaller than the largest: NaN around it.
+                padded = np.full(shape, np.nan, dtype=ARRAY_DTYPES[key])
+                padded[:height, :width] = data
+                data = padded
+            chunks.write(index, data)
         if alignment is not None:
             self._chunks["alignment"].write(
                 index, np.asarray(alignment, dtype=np.float64).reshape(1, 3)[0]

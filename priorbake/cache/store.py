@@ -13,8 +13,8 @@ import cv2
 import google_crc32c
 import numpy as np
 import zarr
-from numcodecs import Blosc, blosc
-from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ZstdCodec
+from numcodecs import Blosc, VLenUTF8, Zstd, blosc
+from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, VLenUTF8Codec, ZstdCodec
 from zarr.storage import LocalStore
 
 from priorbake.cache.remote import Location, zarr_store
@@ -49,11 +49,13 @@ def _as_rows(x: np.ndarray) -> np.ndarray:
 
 
 def copy_cast(src: np.ndarray, out: np.ndarray) -> None:
-    """``out[...] = src`` with a cast; float16 -> float32 through OpenCV, whose
-    vectorised conversion is several times faster than numpy's here (exact)."""
+    """``out[...] = src`` with a cast; float16 <-> float32 through OpenCV, whose
+    vectorised conversion is several times faster than numpy's here (exact: the
+    same bits for every number, ties to even, overflow to inf; a NaN stays NaN,
+    though a signalling NaN's payload is quieted where numpy truncates it)."""
+    pair = (src.dtype, out.dtype)
     if (
-        src.dtype == np.float16
-        and out.dtype == np.float32
+        pair in ((np.float16, np.float32), (np.float32, np.float16))
         and out.shape == src.shape
         and out.flags.c_contiguous
         and src.ndim in (2, 3)
@@ -62,7 +64,8 @@ def copy_cast(src: np.ndarray, out: np.ndarray) -> None:
         and src.size
     ):
         dst = _as_rows(out)
-        got = cv2.multiply(_as_rows(src), 1.0, dst=dst, dtype=cv2.CV_32F)
+        depth = cv2.CV_32F if out.dtype == np.float32 else cv2.CV_16F
+        got = cv2.multiply(_as_rows(src), 1.0, dst=dst, dtype=depth)
         if got is dst or np.shares_memory(got, dst):
             return
     np.copyto(out, src, casting="unsafe")
@@ -97,6 +100,7 @@ class _Scratch(threading.local):
 
 
 _SCRATCH = _Scratch()
+_VLEN_UTF8 = VLenUTF8()
 
 
 def compressors(dtype: str) -> list:
@@ -158,10 +162,11 @@ class _DirectChunks:
 
     zarr-python's per-chunk machinery (an event loop round trip and several
     buffer copies) costs more than encoding or decoding a Blosc chunk of a
-    view; for the layout priorbake writes (one chunk per view, bytes + Blosc
-    (+ crc32c) codecs, a local directory store) the cache handles the chunk
-    files itself, byte for byte as zarr would (a test compares them). Any other
-    array goes through zarr (``supported`` is False).
+    view; for the layouts priorbake writes (one chunk per view; bytes + Blosc
+    for numbers, vlen-utf8 + zstd for the strings of ``state/``; crc32c last;
+    a local directory store) the cache handles the chunk files itself, byte
+    for byte as zarr would (a test compares them). Any other array goes
+    through zarr (``supported`` is False).
 
     ``names`` (view names) only serve the message of a damaged chunk.
     """
@@ -173,8 +178,8 @@ class _DirectChunks:
         codecs = list(getattr(meta, "codecs", ()))
         store = array.store_path.store
         chunks = tuple(meta.chunk_grid.chunk_shape)
-        # None for string arrays, which go through zarr.
-        self.dtype: Any = np.dtype(str(array.dtype)) if array.dtype.kind not in "TUO" else None
+        strings = array.dtype.kind in "TUO"
+        self.dtype: Any = np.dtype(object) if strings else np.dtype(str(array.dtype))
         self.local = isinstance(store, LocalStore)
         # zarr's crc32c codec, when last, appends the checksum of every chunk's bytes.
         self.crc = bool(codecs) and isinstance(codecs[-1], Crc32cCodec)
@@ -184,26 +189,28 @@ class _DirectChunks:
         if self.local:
             self.root = Path(store.root) / array.store_path.path
             self.encoding = meta.chunk_key_encoding
-        self.supported = (
-            self.local
-            and self.per_view
-            and len(inner) == 2
-            and isinstance(inner[0], BytesCodec)
-            and (inner[0].endian is None or inner[0].endian.value == sys.byteorder)
-            and isinstance(inner[1], BloscCodec)
-        )
+        self.codec: Any = None
+        if self.local and self.per_view and len(inner) == 2:
+            first, second = inner
+            if (
+                not strings
+                and isinstance(first, BytesCodec)
+                and (first.endian is None or first.endian.value == sys.byteorder)
+                and isinstance(second, BloscCodec)
+            ):
+                self.codec = Blosc(
+                    cname=second.cname.value,
+                    clevel=second.clevel,
+                    shuffle=_SHUFFLE[second.shuffle.value],
+                    blocksize=second.blocksize,
+                )
+            elif strings and isinstance(first, VLenUTF8Codec) and isinstance(second, ZstdCodec):
+                self.codec = Zstd.from_config({"level": second.level, "checksum": second.checksum})
+        self.strings = strings
+        self.supported = self.codec is not None
         if self.supported:
-            blosc_codec = inner[1]
             self.fill = meta.fill_value
-            self.nbytes = np.dtype(self.dtype).itemsize * int(
-                np.prod(self.chunk_shape, dtype=np.int64)
-            )
-            self.codec = Blosc(
-                cname=blosc_codec.cname.value,
-                clevel=blosc_codec.clevel,
-                shuffle=_SHUFFLE[blosc_codec.shuffle.value],
-                blocksize=blosc_codec.blocksize,
-            )
+            self.nbytes = self.dtype.itemsize * int(np.prod(self.chunk_shape, dtype=np.int64))
 
     def path(self, index: int) -> Path:
         return self.root / self.encoding.encode_chunk_key((index,) + (0,) * len(self.chunk_shape))
@@ -248,6 +255,14 @@ class ChunkReader(_DirectChunks):
         raw = self.verify(index, required=required)
         if raw is None:
             return np.full(self.chunk_shape, self.fill, dtype=self.dtype)
+        if self.strings:
+            try:
+                items = _VLEN_UTF8.decode(self.codec.decode(raw))
+            except Exception:
+                raise self.damaged(index, "does not decompress") from None
+            if items.size != max(1, int(np.prod(self.chunk_shape))):
+                raise self.damaged(index, f"holds {items.size} strings, not one")
+            return items.reshape(self.chunk_shape)
         out = np.empty(self.chunk_shape, self.dtype)
         self._decompress(index, raw, out)
         return out
@@ -281,6 +296,8 @@ class ChunkReader(_DirectChunks):
             np.copyto(out, np.asarray(self.array[index])[:h, :w], casting="unsafe")
             return
         shape = self.chunk_shape
+        if self.strings:
+            raise ValueError("read_into: a string array has no maps; use read")
         if out.shape[2:] != shape[2:] or h > shape[0] or w > shape[1]:
             raise ValueError(f"read_into: out has shape {out.shape}, chunks are {shape}")
         raw = self.verify(index, required=required)
@@ -318,10 +335,17 @@ def read_flags(array) -> np.ndarray:
 
 
 class ChunkWriter(_DirectChunks):
-    def write(self, index: int, data: np.ndarray) -> None:
-        """Replace the chunk of view ``index`` with ``data`` (its full trailing shape)."""
-        data = np.asarray(data, dtype=self.dtype)
-        if not data.flags.c_contiguous:
+    def write(self, index: int, data: Any) -> None:
+        """Replace the chunk of view ``index`` with ``data`` (its full trailing shape;
+        a str for a string array)."""
+        if self.strings:
+            data = np.asarray(data, dtype=object).reshape(self.chunk_shape)
+        elif np.asarray(data).dtype != self.dtype:
+            cast = np.empty(np.shape(data), self.dtype)
+            copy_cast(np.asarray(data), cast)
+            data = cast
+        data = np.asarray(data)
+        if not data.flags.c_contiguous:  # (not ascontiguousarray: it makes a 0-d array 1-d)
             data = data.copy()
         if not self.supported:
             self.array[index] = data
@@ -330,15 +354,23 @@ class ChunkWriter(_DirectChunks):
             raise ValueError(
                 f"chunk of view {index}: expected shape {self.chunk_shape}, got {data.shape}"
             )
+        if self.strings:
+            items = np.array([str(v) for v in data.reshape(-1)], dtype=object)
+            encoded = self.codec.encode(_VLEN_UTF8.encode(items))
+        else:
+            encoded = self.codec.encode(data)
+        self._replace(index, encoded)
+
+    def _replace(self, index: int, encoded: bytes) -> None:
         path = self.path(index)
         path.parent.mkdir(parents=True, exist_ok=True)
         # Write then rename, so an interrupted write never leaves half a chunk.
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        encoded = self.codec.encode(data)
-        if self.crc:
-            encoded = encoded + google_crc32c.value(encoded).to_bytes(4, "little")
         try:
-            tmp.write_bytes(encoded)
+            with open(tmp, "wb") as f:
+                f.write(encoded)
+                if self.crc:
+                    f.write(google_crc32c.value(encoded).to_bytes(4, "little"))
             os.replace(tmp, path)
         except BaseException as exc:
             tmp.unlink(missing_ok=True)  # a full disk leaves no half chunk behind

@@ -347,6 +347,55 @@ def test_direct_chunks_are_byte_identical_to_zarr(tmp_path, dtype, trailing):
     np.testing.assert_array_equal(ChunkReader(arr).read(1), np.asarray(data).reshape(trailing))
 
 
+@pytest.mark.parametrize("text", ["", "sparse", "fit rejected: 3/40 inliers (needs 50%) \u00e9"])
+def test_direct_string_chunks_are_byte_identical_to_zarr(tmp_path, text):
+    """state/ strings (vlen-utf8, zstd, crc32c) written straight to their files."""
+    from priorbake.cache.store import ChunkReader, ChunkWriter, create_array
+
+    group = zarr.open_group(str(tmp_path / "g"), mode="w", zarr_format=3)
+    arr = create_array(group, "s", shape=(2,), chunks=(1,), dtype=str, fill_value="")
+    arr[0] = text
+    writer = ChunkWriter(arr)
+    assert writer.supported and writer.strings
+    writer.write(1, text)
+    assert writer.path(1).read_bytes() == writer.path(0).read_bytes()
+    assert arr[1] == text
+    assert ChunkReader(arr).read(1) == text
+    assert ChunkReader(arr).read(0) == text
+
+
+def test_float32_to_float16_chunks_match_numpy_bit_for_bit(tmp_path):
+    """A float32 map written to a float16 array is cast through OpenCV: the same bits as
+    numpy for every number (ties to even, overflow to inf); a NaN stays a NaN (the
+    hardware conversion quiets a signalling NaN's payload, numpy truncates it)."""
+    from priorbake.cache.store import ChunkWriter, compressors, copy_cast
+
+    every = np.arange(2**16, dtype=np.uint16).view(np.float16).astype(np.float32)
+    # every float16, and the float32 values halfway between neighbours (ties to even)
+    with np.errstate(invalid="ignore"):  # inf - inf and NaN neighbours: NaN
+        halfway = (every[:-1] + (every[1:] - every[:-1]) / 2).astype(np.float32)
+    values = np.concatenate([every, halfway, np.float32([65519.0, 65520.0, 1e-8, 7e4])])
+    values = np.pad(values, (0, (-values.size) % 96))
+    grid = values.reshape(-1, 32, 3)
+    out = np.empty(grid.shape, np.float16)
+    with np.errstate(over="ignore", invalid="ignore"):
+        expected = grid.astype(np.float16)
+        copy_cast(grid, out)
+    numbers = ~np.isnan(grid)
+    np.testing.assert_array_equal(out[numbers].view(np.uint16), expected[numbers].view(np.uint16))
+    assert np.isnan(out[~numbers]).all() and (~numbers).sum() > 1000
+    arr = zarr.create_array(
+        str(tmp_path / "n"),
+        shape=(1, *grid.shape),
+        chunks=(1, *grid.shape),
+        dtype="float16",
+        compressors=compressors("float16"),
+        fill_value=np.nan,
+    )
+    ChunkWriter(arr).write(0, grid)
+    np.testing.assert_array_equal(np.asarray(arr[0]).view(np.uint16), out.view(np.uint16))
+
+
 def test_as_float32_is_exact_for_every_float16():
     from priorbake.cache.store import as_float32
 
