@@ -485,6 +485,10 @@ def open_session(
     options.log_severity_level = 3
     if threads is not None:
         options.intra_op_num_threads = int(threads)
+    # onnxruntime's pool threads spin for new work after every run; between the
+    # runs of a bake that spinning took ~45 ms of CPU a view from the decode and
+    # writer threads (bench/bench_bake.py). Within a run they still spin.
+    options.add_session_config_entry("session.force_spinning_stop", "1")
     error = None
     try:
         session = ort.InferenceSession(str(path), sess_options=options, providers=usable)

@@ -319,3 +319,13 @@ def test_weights_info_without_external_data(tmp_path):
     info = weights_info(path)
     assert info["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
     assert info["bytes"] == path.stat().st_size
+
+
+def test_pool_threads_stop_spinning_after_a_run(tmp_path):
+    """onnxruntime's pool threads would spin between the runs of a bake, taking the
+    decode and writer threads' CPU (~45 ms a view, bench/bench_bake.py)."""
+    path = tmp_path / "m.onnx"
+    da2_model(path)
+    model = open_session(path, "cpu")
+    options = model.session.get_session_options()
+    assert options.get_session_config_entry("session.force_spinning_stop") == "1"
