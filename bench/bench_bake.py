@@ -38,6 +38,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -134,7 +135,7 @@ _STEPS = {
         ("geometry/normals.py", "normals_from_depth"),
         ("geometry/normals.py", "orient_normals"),
     ],
-    "pad + encode + crc32c + write chunks": [("cache/writer.py", "write_view")],
+    "cast + encode + crc32c + write chunks": [("cache/prior_writer.py", "write_view")],
 }
 
 
@@ -213,15 +214,35 @@ def profile_bake(scene_dir: Path, weights: Path, cache: Path) -> dict:
     }
 
 
+def _marginal_cpu(scene_dir: Path, weights: Path, cache: Path, rounds: int) -> list[float]:
+    """CPU seconds a view adds to a bake in this process, unprofiled: (CPU of a bake of
+    every view - CPU of a bake of the first 4) / the difference in views, per round."""
+    scene = load_scene(str(scene_dir))
+    few = replace(scene, views=scene.views[:4])
+    model = load_model("depth-anything-v2", weights=weights, device="cpu")
+    per_view = []
+    for k in range(rounds + 1):  # the first round warms the caches and is dropped
+        cpu = {}
+        for which in (("all", scene), ("few", few))[:: 1 if k % 2 else -1]:
+            shutil.rmtree(cache, ignore_errors=True)
+            c0 = time.process_time()
+            bake(which[1], model, cache / "x.zarr")
+            cpu[which[0]] = time.process_time() - c0
+        if k:
+            per_view.append((cpu["all"] - cpu["few"]) / (len(scene.views) - len(few.views)))
+    return per_view
+
+
 def cpu_outside(tmp: Path, scene: Path, pairs: int) -> dict:
-    # The images encode inverse depth (16-bit PNG) and the trivial model maps it
-    # back to a disparity, so every view's sparse fit is accepted and every step
-    # (fit, normals from the aligned depth, all arrays) runs as with a real model.
+    # The images encode inverse depth and the trivial model maps it back to a
+    # disparity, so every view's sparse fit is accepted and every step (fit,
+    # normals from the aligned depth, all arrays) runs as with a real model.
     trivial = tmp / "trivial.onnx"
     da2_model(trivial, scale=2.0, offset=0.3)
-    prof = profile_bake(scene, trivial, tmp / "profiled")
+    prof = profile_bake(scene, trivial, tmp / f"profiled-{scene.name}")
+    marginal = _marginal_cpu(scene, trivial, tmp / f"marginal-{scene.name}", pairs)
     shapes = input_shapes(scene, trivial)
-    cache = tmp / "cache-trivial"
+    cache = tmp / f"cache-trivial-{scene.name}"
     env = env_with(str(ROOT))
     res = alternate(
         pairs,
@@ -230,7 +251,40 @@ def cpu_outside(tmp: Path, scene: Path, pairs: int) -> dict:
         before=lambda: shutil.rmtree(cache, ignore_errors=True),
     )
     res["profile"] = prof
+    res["marginal"] = marginal
     return res
+
+
+def print_cpu_outside(c: dict, what: str) -> None:
+    p = c["profile"]
+    per = 1000.0 / p["views"]
+    print(
+        f"CPU outside the model, trivial model, {p['views']} views of {p['mp']:.2f} MP ({what}), "
+        f"alignment {p['summary'].methods}:"
+    )
+    marginal = [m * 1000 for m in c["marginal"]]
+    print(
+        f"  a view's CPU in a bake, unprofiled (bake of every view - bake of 4, all threads): "
+        f"{_span(marginal, '{:.1f}')} ms/view = {_span([m / p['mp'] for m in marginal], '{:.1f}')} "
+        f"ms/MP (target <= 40)"
+    )
+    print("  profile (cProfile on each thread's CPU clock; the profiler adds its own cost):")
+    outside = 0.0
+    for step, seconds in p["steps"].items():
+        print(f"    {step:42s} {seconds * per:7.1f} ms/view {seconds * per / p['mp']:7.1f} ms/MP")
+        if not step.startswith(" ") and not step.startswith("session.run"):
+            outside += seconds
+    rest = p["profiled_s"] - outside
+    print(f"    {'everything else (store, attrs, threads)':42s} {rest * per:7.1f} ms/view")
+    extra = [
+        (m.cpu_s - f.cpu_s) * 1000 / p["views"]
+        for m, f in zip(c["measured"], c["floor"], strict=True)
+    ]
+    print(
+        f"  whole process, `priorbake run` CPU - plain script CPU: {_span(extra, '{:.0f}')} "
+        f"ms/view = {_span([e / p['mp'] for e in extra], '{:.0f}')} ms/MP (with imports and "
+        f"store creation, {p['views']} views)"
+    )
 
 
 # --------------------------------------------------------------------------- imports
@@ -361,44 +415,19 @@ def main() -> None:
                     f"(pairs {_span(o['model_ratios'])}) (target <= 1.03)"
                 )
         if "cpu" not in skip:
-            aligned_scene = tmp / "scene-inverse-depth"
-            write_colmap_scene(
-                aligned_scene,
-                n_views=args.views,
-                size=size,
-                n_points=400,
-                image_mode="inverse_depth",
-            )
-            c = cpu_outside(tmp, aligned_scene, args.pairs)
-            p = c["profile"]
-            per = 1000.0 / p["views"]
-            print(
-                f"CPU outside the model, trivial model, in-process profile (thread CPU), "
-                f"{p['views']} views of {p['mp']:.2f} MP (16-bit PNGs), alignment "
-                f"{p['summary'].methods}:"
-            )
-            outside = 0.0
-            for step, seconds in p["steps"].items():
-                line = f"  {step:42s} {seconds * per:7.1f} ms/view {seconds * per / p['mp']:7.1f} ms/MP"
-                print(line)
-                if not step.startswith(" ") and not step.startswith("session.run"):
-                    outside += seconds
-            rest = p["profiled_s"] - outside
-            print(f"  {'everything else (store, attrs, threads)':42s} {rest * per:7.1f} ms/view")
-            total = p["profiled_s"] * per
-            print(
-                f"  total outside session.run: {total:.1f} ms/view = {total / p['mp']:.1f} ms/MP "
-                f"per view (target <= 40)"
-            )
-            extra = [
-                (m.cpu_s - f.cpu_s) * 1000 / p["views"]
-                for m, f in zip(c["measured"], c["floor"], strict=True)
-            ]
-            print(
-                f"  whole process, `priorbake run` CPU - plain script CPU: {_span(extra, '{:.0f}')} "
-                f"ms/view = {_span([e / p['mp'] for e in extra], '{:.0f}')} ms/MP (with imports and "
-                f"store creation, {p['views']} views)"
-            )
+            # JPEG as most captures are (COLMAP, Tanks and Temples), and 16-bit PNG,
+            # whose decode alone costs ~20 ms/MP.
+            for fmt, what in (("jpg", "8-bit JPEGs"), ("png", "16-bit PNGs")):
+                aligned_scene = tmp / f"scene-inverse-depth-{fmt}"
+                write_colmap_scene(
+                    aligned_scene,
+                    n_views=args.views,
+                    size=size,
+                    n_points=400,
+                    image_mode="inverse_depth",
+                    image_format=fmt,
+                )
+                print_cpu_outside(cpu_outside(tmp, aligned_scene, args.pairs), what)
         if "imports" not in skip:
             trivial = tmp / "trivial.onnx"
             da2_model(trivial)

@@ -277,21 +277,31 @@ def apply_scale_shift(
     Args:
         depth_model: (H, W) float. depth_kind: ``disparity`` or a depth kind.
     Returns:
-        (H, W) float64.
+        (H, W) float32 for a float32 map (computed in float32: a bake's maps are
+        float32 and every step in float64 doubled the memory traffic), else float64.
     """
-    fitted = scale * np.asarray(depth_model, dtype=np.float64) + shift
+    depth_model = np.asarray(depth_model)
+    dtype = np.float32 if depth_model.dtype == np.float32 else np.float64
+    fitted = np.multiply(depth_model, dtype(scale), dtype=dtype)
+    fitted += dtype(shift)
     if depth_kind != "disparity":
         return fitted
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(fitted > 0, 1.0 / fitted, np.nan)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inverse = np.divide(dtype(1.0), fitted)
+    # where the fit is not positive (0 gives inf, a negative value a negative depth)
+    inverse[~(fitted > 0)] = np.nan
+    return inverse
 
 
 def _positive(depth: np.ndarray) -> np.ndarray:
     """float32 depth, NaN where not positive or too large for float32 (a disparity near 0)."""
+    depth = np.asarray(depth)
     with np.errstate(invalid="ignore", over="ignore"):
-        depth = np.asarray(depth, dtype=np.float64)
-        ok = (depth > 0) & (depth < np.finfo(np.float32).max)
-        return np.where(ok, depth, np.nan).astype(np.float32)
+        if depth.dtype != np.float32:
+            depth = np.where(depth < np.finfo(np.float32).max, depth, np.inf).astype(np.float32)
+        ok = depth > 0
+        ok &= depth < np.inf
+        return np.where(ok, depth, np.float32(np.nan))
 
 
 def align_to_sparse(
@@ -514,10 +524,10 @@ def align_view(
             return None
         if offered.scale is not None:
             a = offered.scale
-            return _positive(a.scale * depth_model.astype(np.float64)), a
+            return _positive(np.float32(a.scale) * depth_model.astype(np.float32)), a
         if offered.similarity is not None:
             s = offered.similarity
-            return _positive(s.scale * depth_model.astype(np.float64)), Alignment(
+            return _positive(np.float32(s.scale) * depth_model.astype(np.float32)), Alignment(
                 "sim3", s.scale, 0.0, s.rmse
             )
         return None

@@ -210,8 +210,7 @@ def sample_bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
     i1 = np.minimum(i0 + 1, h - 1)
     fu = u - j0
     fv = v - i0
-    src = img.astype(np.float64)
-    out = np.zeros(src.shape[2:], dtype=np.float64)
+    out = np.zeros(img.shape[2:], dtype=np.float64)
     for ii, jj, wt in (
         (i0, j0, (1 - fv) * (1 - fu)),
         (i0, j1, (1 - fv) * fu),
@@ -219,7 +218,7 @@ def sample_bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
         (i1, j1, fv * fu),
     ):
         wt = wt if img.ndim == 2 else wt[:, None]
-        tap = src[ii, jj]
+        tap = img[ii, jj].astype(np.float64)  # the taps only, not the whole map
         out = out + np.where(wt == 0, 0.0, wt * tap)
     out = np.asarray(out, dtype=np.float64)
     if img.ndim == 2:

@@ -214,6 +214,13 @@ def _write_png(
         raise OSError(f"cv2 could not write {path}")
 
 
+def _write_jpg(path: Path, rgb01: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pixels = np.round(np.clip(rgb01[..., ::-1], 0.0, 1.0) * 255).astype(np.uint8)
+    if not cv2.imwrite(str(path), pixels, [cv2.IMWRITE_JPEG_QUALITY, 95]):
+        raise OSError(f"cv2 could not write {path}")
+
+
 def _arc_cameras(
     n_views: int, *, radius: float, elevation_deg: float, span_deg: float, target
 ) -> np.ndarray:
@@ -301,6 +308,7 @@ def write_colmap_scene(
     sparse_subdir: str = "sparse/0",
     camera_model: str = "PINHOLE",
     image_mode: str = "texture",
+    image_format: str = "png",
     geometry: str = "plane_box",
     n_points: int = 120,
     outlier_fraction: float = 0.0,
@@ -328,6 +336,8 @@ def write_colmap_scene(
         camera_model: PINHOLE, SIMPLE_PINHOLE, or a distorted model (SIMPLE_RADIAL, RADIAL,
             OPENCV) whose images are rendered through the distortion.
         image_mode: ``"texture"`` (8-bit RGB) or ``"inverse_depth"`` (16-bit RGB encoding 1/depth).
+        image_format: ``"png"``, or ``"jpg"`` (8-bit JPEG, quality 95, as most captures are;
+            inverse depth then has 8 bits).
         geometry: ``"plane_box"`` or ``"plane"``.
         n_points: sparse points to write.
         outlier_fraction: fraction of observations made wrong.
@@ -341,6 +351,8 @@ def write_colmap_scene(
         raise ValueError(f"image_mode: expected 'texture' or 'inverse_depth', got {image_mode!r}")
     if geometry not in ("plane_box", "plane"):
         raise ValueError(f"geometry: expected 'plane_box' or 'plane', got {geometry!r}")
+    if image_format not in ("png", "jpg"):
+        raise ValueError(f"image_format: expected 'png' or 'jpg', got {image_format!r}")
     root = Path(root)
     rng = np.random.default_rng(seed)
     poses = _arc_cameras(
@@ -354,20 +366,25 @@ def write_colmap_scene(
         raise AssertionError(
             "test scene: some pixels see no surface; use a wider image or other size"
         )
-    names = [f"{i:04d}.png" for i in range(n_views)]
+    names = [f"{i:04d}.{image_format}" for i in range(n_views)]
     image_dir = root / "images"
     inv = 1.0 / gt["depth"]
     inv_min, inv_max = float(inv.min()), float(inv.max())
     for i, name in enumerate(names):
         if image_mode == "texture":
-            _write_png(image_dir / name, gt["rgb"][i])
+            rgb, bits = gt["rgb"][i], 8
         else:
             value = (inv[i] - inv_min) / (inv_max - inv_min)
-            _write_png(image_dir / name, np.repeat(value[..., None], 3, axis=2), bits=16)
+            rgb, bits = np.repeat(value[..., None], 3, axis=2), 16
+        if image_format == "jpg":
+            _write_jpg(image_dir / name, rgb)
+        else:
+            _write_png(image_dir / name, rgb, bits=bits)
         if with_masks:
             mask = gt["on_box"][i].astype(np.float64)
             (root / "mask").mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(root / "mask" / name), np.round(mask * 255).astype(np.uint8))
+            mask_name = Path(name).with_suffix(".png").name
+            cv2.imwrite(str(root / "mask" / mask_name), np.round(mask * 255).astype(np.uint8))
 
     sparse = _sample_sparse(rng, cameras, poses, size, n_points, WORLDS[geometry])
     # Observations per view, in point order; outliers move the pixel, keep the 3D point.
