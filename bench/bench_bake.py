@@ -12,12 +12,15 @@
    the same runs alone (the floor script's time inside session.run): target
    <= 1.03.
 2. CPU outside the model. The same scene with a trivial model (one affine
-   map of a channel), baked in this process under a per-thread CPU profiler
-   (cProfile with time.thread_time in the main, decode and writer threads):
-   per-step CPU in ms per view and per megapixel. Target: <= 40 ms per MP per
-   view in total. The whole-process CPU of ``priorbake run`` minus that of the
-   floor script with the same trivial model is printed beside it (it also
-   counts the fixed cost of imports and of opening the store).
+   map of a channel), as 8-bit JPEGs (as most captures are) and as 16-bit
+   PNGs (whose decode alone is ~20 ms/MP). The headline is a view's CPU in an
+   unprofiled bake in this process, every thread counted: (CPU of a bake of
+   every view - CPU of a bake of the first 4) / the difference in views.
+   Target: <= 40 ms per MP per view. Beside it, a per-step profile (cProfile
+   with time.thread_time in the main, decode and writer threads; the profiler
+   inflates small calls), and the whole-process CPU of ``priorbake run`` minus
+   that of the floor script with the same trivial model (it also counts the
+   fixed cost of imports and of opening the store).
 3. Import time of ``load_model`` in a fresh process (``-X importtime``: the
    slowest top-level imports).
 4. Memory: peak RSS of a 120-view and a 20-view bake (cheap model, 640x480),
@@ -372,11 +375,11 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=24)
     parser.add_argument("--size", default="1152x864")
     parser.add_argument("--pairs", type=int, default=3)
-    parser.add_argument("--channels", type=int, default=32, help="stand-in hidden channels")
-    parser.add_argument("--layers", type=int, default=9, help="stand-in convolutions")
+    parser.add_argument("--channels", type=int, default=48, help="stand-in hidden channels")
+    parser.add_argument("--layers", type=int, default=12, help="stand-in convolutions")
     parser.add_argument(
         "--nice",
-        default="19,0",
+        default="10,0",
         help="helper-thread nice values to compare (PRIORBAKE_HELPER_NICE)",
     )
     parser.add_argument("--small", type=int, default=20)
