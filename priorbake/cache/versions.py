@@ -24,12 +24,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import jsonschema
-
 from priorbake import __version__
 from priorbake.cache.remote import Location
 from priorbake.errors import InputError, VersionError
-from priorbake.resources import schema
+from priorbake.resources import conforms, schema
 
 __all__ = [
     "ATTRS_KEY",
@@ -182,6 +180,10 @@ def _migration_path(kind: str, major: int) -> bool:
 
 
 def _validate(instance: dict, schema_name: str, where) -> None:
+    if conforms(instance, schema_name):
+        return  # certainly valid: no need to import jsonschema (resources.conforms)
+    import jsonschema
+
     validator = jsonschema.Draft202012Validator(schema(schema_name))
     errors = sorted(validator.iter_errors(instance), key=lambda e: list(e.absolute_path))
     if errors:

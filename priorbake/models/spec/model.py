@@ -41,7 +41,7 @@ from priorbake.models.preprocess import (
     take_map,
     take_vectors,
 )
-from priorbake.resources import schema
+from priorbake.resources import conforms, schema
 from priorbake.scene.images import LoadedImage
 from priorbake.scene.types import Scene
 
@@ -193,6 +193,17 @@ def load_spec(spec: str | Path) -> ModelSpec:
     return parse_spec(path.read_bytes(), source=str(path))
 
 
+def _schema_errors(data) -> list:
+    """jsonschema's errors, sorted; only for a spec that is not certainly valid (importing
+    jsonschema costs more than the rest of loading a spec)."""
+    import jsonschema
+
+    validator = jsonschema.Draft202012Validator(_schema())
+    return sorted(
+        validator.iter_errors(data), key=lambda e: (list(map(str, e.absolute_path)), e.message)
+    )
+
+
 def _where(path) -> str:
     out = ""
     for part in path:
@@ -205,8 +216,6 @@ def parse_spec(raw: bytes | str | dict, source: str = "<spec>") -> ModelSpec:
 
     Every problem is an :class:`InputError` ``"spec SOURCE: FIELD: what is wrong"``.
     """
-    import jsonschema
-
     if isinstance(raw, dict):
         data = raw
         digest = hashlib.sha256(json.dumps(raw, sort_keys=True).encode()).hexdigest()
@@ -218,11 +227,10 @@ def parse_spec(raw: bytes | str | dict, source: str = "<spec>") -> ModelSpec:
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise InputError(f"spec {source}: not valid TOML: {exc}") from None
 
-    validator = jsonschema.Draft202012Validator(_schema())
-    errors = sorted(
-        validator.iter_errors(data), key=lambda e: (list(map(str, e.absolute_path)), e.message)
-    )
+    errors = [] if conforms(data, _SCHEMA_FILE) else _schema_errors(data)
     if errors:
+        import jsonschema  # imported already by _schema_errors
+
         err = jsonschema.exceptions.best_match(errors)
         where = _where(err.absolute_path)
         more = f" (and {len(errors) - 1} more problems)" if len(errors) > 1 else ""
