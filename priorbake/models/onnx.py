@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from priorbake.errors import InputError, ShapeError
+from priorbake.models.onnxfile import quick_summary
 
 if TYPE_CHECKING:
     import onnxruntime as ort
@@ -423,14 +424,31 @@ def _file_key(path: Path) -> tuple:
     return (str(path.resolve()), st.st_mtime_ns, st.st_size)
 
 
+def _summary(path: Path) -> tuple[int | None, list[Path], bool]:
+    """(opset, external-data files (checked), whether protobuf parsed the file).
+
+    Read off the wire format where that is certain (onnxfile.quick_summary: no copy of
+    the weights), else parsed. A file read that way that is refused later is parsed
+    then, so that protobuf's refusal comes first, as when every file was parsed.
+    """
+    quick = quick_summary(path)
+    if quick is None:
+        proto = _load_proto(path)
+        return _opset(proto), _check_external(path, _external_refs(proto)), True
+    try:
+        return quick[0], _check_external(path, quick[1]), False
+    except InputError:
+        _load_proto(path)
+        raise
+
+
 def external_data_files(path: str | Path) -> list[Path]:
     """The external-data files a model references, sorted; checked to exist."""
     path = Path(path)
     _check_exists(path)
     key = _file_key(path)
     if key not in _EXTERNAL_CACHE:
-        proto = _load_proto(path)
-        _EXTERNAL_CACHE[key] = _check_external(path, _external_refs(proto))
+        _EXTERNAL_CACHE[key] = _summary(path)[1]
     return list(_EXTERNAL_CACHE[key])
 
 
@@ -472,10 +490,7 @@ def open_session(
     path = Path(path)
     requested = providers_for(device)
     _check_exists(path)
-    proto = _load_proto(path)
-    opset = _opset(proto)
-    _EXTERNAL_CACHE[_file_key(path)] = _check_external(path, _external_refs(proto))
-    del proto
+    opset, _EXTERNAL_CACHE[_file_key(path)], parsed = _summary(path)
 
     available = set(ort.get_available_providers())
     usable = [p for p in requested if p in available] or [_CPU]
@@ -489,6 +504,8 @@ def open_session(
     try:
         session = ort.InferenceSession(str(path), sess_options=options, providers=usable)
     except Exception as exc:  # noqa: BLE001 - decide below whether CPU can still run it
+        if not parsed:
+            _load_proto(path)  # a file protobuf refuses is "not an ONNX model", as before
         if usable == [_CPU]:
             raise InputError(
                 f"{path}: onnxruntime cannot load this model: {_one_line(exc)}"
