@@ -175,7 +175,14 @@ def run(
             )
         loaded = load_scene(scenes[0], data_root, split=split, undistort=undistort)
         model = models.enter_context(
-            load_model(model_name, weights=weights, device=device, spec=spec, options=options)
+            load_model(
+                model_name,
+                weights=weights,
+                device=device,
+                spec=spec,
+                options=options,
+                hash_ahead=not dry_run,  # the bake records the weights' sha256
+            )
         )
         fallback = getattr(getattr(model, "session", None), "fallback_message", None)
         for note in [*loaded.extras.get("warnings", []), *([fallback] if fallback else [])]:

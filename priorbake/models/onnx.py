@@ -11,7 +11,6 @@ was expected and what the file has.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import sys
 import time
@@ -23,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from priorbake.errors import InputError, ShapeError
-from priorbake.models.onnxfile import quick_summary
+from priorbake.models.onnxfile import digest, digest_ahead, quick_summary
 
 if TYPE_CHECKING:
     import onnxruntime as ort
@@ -37,6 +36,7 @@ __all__ = [
     "check_contract",
     "describe_tensors",
     "external_data_files",
+    "hash_weights_ahead",
     "import_onnxruntime",
     "installed_runtimes",
     "open_session",
@@ -463,13 +463,23 @@ def weights_info(path: str | Path) -> dict:
     files = [path, *external_data_files(path)]
     key = tuple(_file_key(f) for f in files)
     if key not in _SHA_CACHE:
-        h = hashlib.sha256()
-        for f in files:
-            with open(f, "rb") as fh:
-                while chunk := fh.read(1 << 22):
-                    h.update(chunk)
-        _SHA_CACHE[key] = h.hexdigest()
+        _SHA_CACHE[key] = digest(key, files)
     return {"file": path.name, "sha256": _SHA_CACHE[key], "bytes": sum(k[2] for k in key)}
+
+
+def hash_weights_ahead(path: str | Path) -> None:
+    """Start :func:`weights_info`'s sha256 of a model in a thread (see onnxfile); nothing
+    when the file is missing or not certainly readable (the checks then say why)."""
+    path = Path(path)
+    quick = quick_summary(path) if path.is_file() else None
+    if quick is None:
+        return
+    # As _check_external lists them: sorted by location.
+    files = [path, *(path.parent / location for location in sorted(quick[1]))]
+    if all(f.is_file() for f in files):
+        key = tuple(_file_key(f) for f in files)
+        if key not in _SHA_CACHE:
+            digest_ahead(key, files)
 
 
 # --------------------------------------------------------------------------- sessions

@@ -1,4 +1,5 @@
-"""What the pre-load checks need from an ``.onnx`` file, read off its protobuf wire format.
+"""What priorbake reads from an ``.onnx`` file itself: the pre-load checks' facts, read off
+its protobuf wire format, and the sha256 of its weights, computed ahead.
 
 Parsing a model with protobuf copies every weight twice (the file's bytes, then the
 message): about 0.3 s for a 270 MB model, more than onnxruntime takes to open it.
@@ -10,14 +11,21 @@ It answers None for anything it does not read exactly as protobuf would (a field
 given twice that protobuf would merge, an unknown enum value, a malformed record,
 an empty graph...): the caller then parses the file with protobuf as before, so
 every refusal keeps its message.
+
+The sha256 that a prior's provenance records reads every byte of the weights
+(about 0.9 s for a 1.3 GB model); :func:`digest_ahead` starts it in a thread
+while onnxruntime opens the same file (which releases the GIL), and
+:func:`digest` takes the result, or computes it there when none was started.
 """
 
 from __future__ import annotations
 
+import hashlib
 import mmap
+import threading
 from pathlib import Path
 
-__all__ = ["quick_summary"]
+__all__ = ["digest", "digest_ahead", "quick_summary", "sha256_files"]
 
 # onnx-ml.proto field numbers.
 _MODEL_IR_VERSION, _MODEL_GRAPH, _MODEL_OPSET = 1, 7, 8
@@ -194,3 +202,53 @@ def quick_summary(path: Path) -> tuple[int | None, dict[str, int]] | None:
             return _summary(data)
     except (_Unsure, OSError, ValueError, RecursionError):
         return None
+
+
+# --------------------------------------------------------------------------- sha256 ahead
+
+
+def sha256_files(files: list[Path]) -> str:
+    """The sha256 of the files' bytes, one after the other."""
+    h = hashlib.sha256()
+    buf = bytearray(1 << 24)  # large reads: few GIL hand-overs when another thread runs Python
+    view = memoryview(buf)
+    for file in files:
+        with open(file, "rb", buffering=0) as f:
+            while n := f.readinto(buf):
+                h.update(view[:n])
+    return h.hexdigest()
+
+
+class _Ahead(threading.Thread):
+    def __init__(self, files: list[Path]):
+        # A daemon: a process that stops early (a refused input) does not wait for it.
+        super().__init__(name="priorbake-sha256", daemon=True)
+        self.files = files
+        self.value: str | None = None
+
+    def run(self) -> None:
+        try:
+            self.value = sha256_files(self.files)
+        except BaseException:  # noqa: BLE001 - digest() computes it again and raises there
+            self.value = None
+
+
+#: key (as the caller keys its files: path, mtime, size of each) -> the thread hashing them
+_AHEAD: dict[tuple, _Ahead] = {}
+
+
+def digest_ahead(key: tuple, files: list[Path]) -> None:
+    """Start hashing ``files`` in a thread, for a later :func:`digest` with the same key."""
+    if key not in _AHEAD:
+        _AHEAD[key] = ahead = _Ahead(list(files))
+        ahead.start()
+
+
+def digest(key: tuple, files: list[Path]) -> str:
+    """The sha256 of ``files``: the one started ahead with this key, else computed now."""
+    ahead = _AHEAD.pop(key, None)
+    if ahead is not None:
+        ahead.join()
+        if ahead.value is not None:
+            return ahead.value
+    return sha256_files(files)

@@ -53,11 +53,14 @@ def load_model(
     device: str = "auto",
     spec: str | Path | None = None,
     options: dict | None = None,
+    hash_ahead: bool = False,
 ) -> PriorModel:
     """A ready model: ``name`` is a known model or, with ``spec``, any name for a spec model.
 
     ``options`` holds model options (``max_frames``, ``context`` for VGGT;
-    ``num_planes``, ``neighbours``, ``resolution`` for plane sweep).
+    ``num_planes``, ``neighbours``, ``resolution`` for plane sweep). ``hash_ahead``: a
+    caller that will record the weights' provenance starts their sha256 now, beside
+    onnxruntime's loading of them.
     """
     options = {k: v for k, v in (options or {}).items() if v is not None}
     if spec is None and name not in MODELS:
@@ -70,6 +73,10 @@ def load_model(
 
         return PlaneSweepModel(**options)
     path = Path(weights) if weights else default_weights(name)
+    if hash_ahead:
+        from priorbake.models.onnx import hash_weights_ahead
+
+        hash_weights_ahead(path)
     if name == "vggt" and spec is None:
         from priorbake.models.vggt.model import VGGTModel
 

@@ -122,3 +122,27 @@ def test_opening_a_model_does_not_import_protobuf(models, tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_sha256_started_ahead_is_the_one_weights_info_records(models, monkeypatch):
+    from priorbake.models import onnxfile
+
+    for path in (models[0], models[1]):  # the second keeps its weights in external data
+        ponnx._SHA_CACHE.clear()
+        expected = ponnx.weights_info(path)
+        ponnx._SHA_CACHE.clear()
+        ponnx.hash_weights_ahead(path)
+        assert len(onnxfile._AHEAD) == 1
+        monkeypatch.setattr(onnxfile, "sha256_files", lambda files: pytest.fail("hashed again"))
+        assert ponnx.weights_info(path) == expected
+        assert onnxfile._AHEAD == {}
+        monkeypatch.undo()
+
+
+def test_nothing_is_hashed_ahead_for_a_file_the_checks_will_refuse(tmp_path):
+    from priorbake.models import onnxfile
+
+    (tmp_path / "junk.onnx").write_bytes(b"\xff" * 64)
+    for path in (tmp_path / "missing.onnx", tmp_path / "junk.onnx"):
+        ponnx.hash_weights_ahead(path)
+        assert onnxfile._AHEAD == {}
