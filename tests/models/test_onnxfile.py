@@ -128,6 +128,7 @@ def test_the_sha256_started_ahead_is_the_one_weights_info_records(models, monkey
     from priorbake.models import onnxfile
 
     for path in (models[0], models[1]):  # the second keeps its weights in external data
+        monkeypatch.setattr(onnxfile, "_AHEAD", {})  # what other tests' refused runs left
         ponnx._SHA_CACHE.clear()
         expected = ponnx.weights_info(path)
         ponnx._SHA_CACHE.clear()
@@ -137,11 +138,13 @@ def test_the_sha256_started_ahead_is_the_one_weights_info_records(models, monkey
         assert ponnx.weights_info(path) == expected
         assert onnxfile._AHEAD == {}
         monkeypatch.undo()
+    ponnx._SHA_CACHE.clear()
 
 
-def test_nothing_is_hashed_ahead_for_a_file_the_checks_will_refuse(tmp_path):
+def test_nothing_is_hashed_ahead_for_a_file_the_checks_will_refuse(tmp_path, monkeypatch):
     from priorbake.models import onnxfile
 
+    monkeypatch.setattr(onnxfile, "_AHEAD", {})
     (tmp_path / "junk.onnx").write_bytes(b"\xff" * 64)
     for path in (tmp_path / "missing.onnx", tmp_path / "junk.onnx"):
         ponnx.hash_weights_ahead(path)
