@@ -7,27 +7,43 @@ failed views, 130 when interrupted).
 
 from __future__ import annotations
 
+import importlib
+
 import click
 
 from priorbake import __version__
 from priorbake.cli.common import interrupted
-from priorbake.cli.confidence import confidence
-from priorbake.cli.demo import demo
-from priorbake.cli.evaluation import eval_
-from priorbake.cli.export import export
-from priorbake.cli.inspection import inspect
-from priorbake.cli.models import models
-from priorbake.cli.plan import plan
-from priorbake.cli.run import run
-from priorbake.cli.status import status
 from priorbake.entry import interrupt_cause
 
 __all__ = ["main"]
+
+#: command -> (module, function). A command's module is imported when the command is
+#: looked up (to run it, or for --help), so `priorbake run` does not import the others.
+_COMMANDS = {
+    "confidence": ("priorbake.cli.confidence", "confidence"),
+    "demo": ("priorbake.cli.demo", "demo"),
+    "eval": ("priorbake.cli.evaluation", "eval_"),
+    "export": ("priorbake.cli.export", "export"),
+    "inspect": ("priorbake.cli.inspection", "inspect"),
+    "models": ("priorbake.cli.models", "models"),
+    "plan": ("priorbake.cli.plan", "plan"),
+    "run": ("priorbake.cli.run", "run"),
+    "status": ("priorbake.cli.status", "status"),
+}
 
 
 class _Main(click.Group):
     """The command group; Ctrl-C or SIGTERM at any moment of a command is one line, exit 130/143
     (click would print ``Aborted!`` and exit 1)."""
+
+    def list_commands(self, ctx):
+        return sorted({*self.commands, *_COMMANDS})
+
+    def get_command(self, ctx, cmd_name):
+        if cmd_name not in self.commands and cmd_name in _COMMANDS:
+            module, name = _COMMANDS[cmd_name]
+            self.add_command(getattr(importlib.import_module(module), name), cmd_name)
+        return self.commands.get(cmd_name)
 
     def invoke(self, ctx):
         try:
@@ -48,7 +64,3 @@ class _Main(click.Group):
 @click.version_option(__version__, prog_name="priorbake")
 def main() -> None:
     """Bake geometric priors (depth, normals, confidence) for Gaussian-splatting trainers."""
-
-
-for _command in (run, plan, inspect, status, confidence, export, eval_, demo, models):
-    main.add_command(_command)

@@ -136,7 +136,6 @@ def run(
     import_pycolmap()  # before anything imports it with glog's SIGTERM handler
     from priorbake.bake.pipeline import bake
     from priorbake.cache.layout import store_path
-    from priorbake.distributed.plan import BakeRequest
     from priorbake.models.registry import load_model
     from priorbake.scene import expand_scenes, load_scene
 
@@ -152,6 +151,8 @@ def run(
         }
         _check_options(model_name, spec, options)
         if wants_units(scenes, cache_dir, scaleout["shard"], scaleout["executor"]):
+            from priorbake.distributed.plan import BakeRequest
+
             request = BakeRequest.from_options(
                 model_name,
                 scenes,

@@ -12,7 +12,7 @@ from tests.support.onnx_builders import da2_model
 from tests.support.paths import REPO
 from tests.support.scenes import write_colmap_scene
 
-#: Imported by other commands or only on a refusal: jsonschema words schema errors,
+#: Used by other commands or only on a refusal: jsonschema words schema errors,
 #: protobuf parses a model the wire walk is unsure of (models/onnxfile.py).
 NOT_IMPORTED = ("jsonschema", "google.protobuf", "onnx", "scipy", "torch", "ray", "submitit")
 
@@ -40,3 +40,10 @@ def test_a_bake_imports_only_what_it_uses(tmp_path):
     assert "priorbake.bake.pipeline" in modules  # it did bake
     unused = [m for m in modules if any(m == n or m.startswith(f"{n}.") for n in NOT_IMPORTED)]
     assert unused == []
+    # The other commands, and the work-unit planner of a dataset run.
+    commands = [m for m in modules if m.startswith(("priorbake.cli.", "priorbake.distributed"))]
+    assert sorted(commands) == [
+        "priorbake.cli.common",
+        "priorbake.cli.run",
+        "priorbake.cli.scaleout",
+    ]
