@@ -136,7 +136,6 @@ def run(
     import_pycolmap()  # before anything imports it with glog's SIGTERM handler
     from priorbake.bake.pipeline import bake
     from priorbake.cache.layout import store_path
-    from priorbake.distributed.plan import BakeRequest
     from priorbake.models.registry import load_model
     from priorbake.scene import expand_scenes, load_scene
 
@@ -152,6 +151,8 @@ def run(
         }
         _check_options(model_name, spec, options)
         if wants_units(scenes, cache_dir, scaleout["shard"], scaleout["executor"]):
+            from priorbake.distributed.plan import BakeRequest
+
             request = BakeRequest.from_options(
                 model_name,
                 scenes,
@@ -175,7 +176,14 @@ def run(
             )
         loaded = load_scene(scenes[0], data_root, split=split, undistort=undistort)
         model = models.enter_context(
-            load_model(model_name, weights=weights, device=device, spec=spec, options=options)
+            load_model(
+                model_name,
+                weights=weights,
+                device=device,
+                spec=spec,
+                options=options,
+                hash_ahead=not dry_run,  # the bake records the weights' sha256
+            )
         )
         fallback = getattr(getattr(model, "session", None), "fallback_message", None)
         for note in [*loaded.extras.get("warnings", []), *([fallback] if fallback else [])]:
