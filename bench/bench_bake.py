@@ -10,7 +10,9 @@
    per-pair wall and CPU ratios are printed. Target: <= 1.10.
    The model's own time inside the bake (the CLI's "s in the model") against
    the same runs alone (the floor script's time inside session.run): target
-   <= 1.03.
+   <= 1.03. Two helper modes (PRIORBAKE_HELPERS): ``wait`` (the default on the
+   CPU: the decode, post-process and store threads wait while a pass runs,
+   priorbake/bake/gate.py) and ``overlap`` (they run beside it at nice +10).
 2. CPU outside the model. The same scene with a trivial model (one affine
    map of a channel), as 8-bit JPEGs (as most captures are) and as 16-bit
    PNGs (whose decode alone is ~20 ms/MP). The headline is a view's CPU in an
@@ -96,19 +98,20 @@ def in_model_seconds(stdout: str) -> float:
     return float(found.group(1))
 
 
-def overhead(tmp: Path, scene: Path, weights: Path, pairs: int, nices: list[int]) -> dict:
-    """Per helper-thread nice value: the bake against the floor, rounds interleaved."""
+def overhead(tmp: Path, scene: Path, weights: Path, pairs: int, modes: list[str]) -> dict:
+    """Per helper mode (``wait``: helpers wait while a pass runs, the default on the CPU;
+    ``overlap``: they run beside it at nice +10): the bake against the floor, interleaved."""
     shapes = input_shapes(scene, weights)
     cache = tmp / "cache"
 
-    def bake_with(nice: int):
+    def bake_with(mode: str):
         env = env_with(str(ROOT))
-        env["PRIORBAKE_HELPER_NICE"] = str(nice)
+        env["PRIORBAKE_HELPERS"] = mode
         return lambda: run_timed(bake_command(scene, weights, cache), env=env)
 
     results = alternate(
         pairs,
-        measured={nice: bake_with(nice) for nice in nices},
+        measured={mode: bake_with(mode) for mode in modes},
         floor=lambda: run_timed(
             floor_command(str(weights), "image", shapes), env=env_with(str(ROOT))
         ),
@@ -375,19 +378,19 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=24)
     parser.add_argument("--size", default="1152x864")
     parser.add_argument("--pairs", type=int, default=3)
-    parser.add_argument("--channels", type=int, default=48, help="stand-in hidden channels")
-    parser.add_argument("--layers", type=int, default=12, help="stand-in convolutions")
+    parser.add_argument("--channels", type=int, default=64, help="stand-in hidden channels")
+    parser.add_argument("--layers", type=int, default=10, help="stand-in convolutions")
     parser.add_argument(
-        "--nice",
-        default="10,0",
-        help="helper-thread nice values to compare (PRIORBAKE_HELPER_NICE)",
+        "--helpers",
+        default="wait,overlap",
+        help="helper modes to compare (PRIORBAKE_HELPERS: wait while a pass runs, or overlap it)",
     )
     parser.add_argument("--small", type=int, default=20)
     parser.add_argument("--large", type=int, default=120)
     parser.add_argument("--skip", default="", help="comma list of: overhead,cpu,imports,memory")
     args = parser.parse_args()
     skip = set(filter(None, args.skip.split(",")))
-    nices = [int(v) for v in args.nice.split(",")]
+    modes = args.helpers.split(",")
     size = tuple(int(v) for v in args.size.split("x"))
     mp = size[0] * size[1] / 1e6
     with tempfile.TemporaryDirectory() as tmp:
@@ -402,12 +405,12 @@ def main() -> None:
         if "overhead" not in skip:
             weights = tmp / "standin.onnx"
             conv_standin(weights, width=args.channels, layers=args.layers)
-            results = overhead(tmp, scene, weights, args.pairs, nices)
-            for nice, o in results.items():
+            results = overhead(tmp, scene, weights, args.pairs, modes)
+            for mode, o in results.items():
                 walls = [m.wall_s for m in o["measured"]]
                 floors = [f.wall_s for f in o["floor"]]
                 print(
-                    f"bake (helper threads at nice +{nice}) / plain session-plus-runs script, "
+                    f"bake (helpers: {mode}) / plain session-plus-runs script, "
                     f"{o['shape']} input, {_span(o['per_view_s'], '{:.2f}')} s a view alone, "
                     f"{args.pairs} rounds:\n"
                     f"  wall {_span(walls, '{:.1f}')} s vs {_span(floors, '{:.1f}')} s: ratio median "

@@ -26,14 +26,16 @@ import cv2
 import numpy as np
 
 from priorbake.bake.align import (
+    AlignedView,
     ViewFailed,
     align_pass,
     align_view,
     check_prediction,
     finish_view,
 )
+from priorbake.bake.gate import CoreGate, helpers_wait
 from priorbake.bake.provenance import image_digests, scene_digests
-from priorbake.bake.seams import THUMB, context_slots, relative_difference, thumbnail, window_attrs
+from priorbake.bake.seams import ContextCheck, window_attrs
 from priorbake.bake.summary import summary_attrs
 from priorbake.cache.prior_writer import PriorWriter
 from priorbake.cache.writer import CacheWriter
@@ -173,168 +175,97 @@ def _load(view: View, size: tuple[int, int]) -> LoadedImage:
     return LoadedImage(rgb=np.clip(rgb, 0.0, 1.0), mask=mask)
 
 
-class _ContextCheck:
-    """How much a view's aligned depth from a pass where it was context differs
-    from the depth written from its own pass: the seams between windows.
+@dataclass
+class _Finished:
+    """A pass as the post-process stage hands it to the store stage: per view to write,
+    (index, its maps, normals from the model) or (index, None, why it failed); and the
+    aligned depths of its context views (for the seams)."""
 
-    Each (view, pass where it is context) has a slot in two per-view state
-    arrays of the prior: ``state/context_disagreement`` (N, K) holds the value
-    once both depths are known, ``state/context_depth`` (N, K, 96, 96) holds a
-    context thumbnail until the view's own depth is written. Both live in the
-    store, so a resumed run ends with the figures of an uninterrupted one.
-    """
-
-    def __init__(self, batches: list[Batch], prior: PriorWriter, written: np.ndarray):
-        self.slots = context_slots(batches)
-        self.context_views = set(self.slots)
-        self.pass_index = {id(b): k for k, b in enumerate(batches)}
-        width = max(len(v) for v in self.slots.values())
-        self.values = prior.rows("context_disagreement", (width,), "float64")
-        self.pending = prior.rows("context_depth", (width, THUMB, THUMB), "float32")
-        self.prior = prior
-        self.written = written.copy()  # views whose own depth is in the store
-        self.thumbs: dict[int, np.ndarray | None] = {}
-
-    def _own(self, i: int) -> np.ndarray | None:
-        if i not in self.thumbs:
-            self.thumbs[i] = thumbnail(self.prior.read_map("depth", i)) if self.written[i] else None
-        return self.thumbs[i]
-
-    def _record(self, i: int, slot: int, value: float | None) -> None:
-        row = np.array(self.values.read(i), dtype=np.float64)
-        row[slot] = np.nan if value is None else value
-        self.values.write(i, row)
-
-    def own(self, i: int, depth: np.ndarray | None) -> None:
-        """View ``i``'s own depth was written (None: written without scene depth)."""
-        self.written[i] = True
-        if i not in self.context_views:
-            return
-        self.thumbs[i] = None if depth is None else thumbnail(depth)
-        pending = np.array(self.pending.read(i))
-        waiting = [s for s in range(len(self.slots[i])) if np.isfinite(pending[s]).any()]
-        own = self.thumbs[i]
-        if own is None or not waiting:
-            return
-        h, w = own.shape
-        for s in waiting:
-            self._record(i, s, relative_difference(pending[s, :h, :w], own))
-        self.pending.clear(i)
-
-    def context(self, i: int, batch: Batch, depth: np.ndarray) -> None:
-        slot = self.slots[i].index(self.pass_index[id(batch)])
-        thumb = thumbnail(depth)
-        own = self._own(i)
-        if own is not None:
-            self._record(i, slot, relative_difference(thumb, own))
-        elif not self.written[i]:
-            pending = np.array(self.pending.read(i))
-            pending[slot] = np.nan
-            pending[slot, : thumb.shape[0], : thumb.shape[1]] = thumb
-            self.pending.write(i, pending)
+    planned: Batch
+    views: list[tuple[int, AlignedView | None, Any]]
+    context: list[tuple[int, np.ndarray]]
 
 
-class _Writer(threading.Thread):
-    """Aligns and writes finished passes behind the model."""
+class _Stage(threading.Thread):
+    """One helper thread of the writer: takes items from ``inbox`` until None."""
 
-    def __init__(
-        self,
-        scene: Scene,
-        model: PriorModel,
-        prior: PriorWriter,
-        summary: BakeSummary,
-        progress: Callable[[int], None] | None,
-    ):
-        super().__init__(name="priorbake-writer", daemon=True)
-        self.scene, self.model, self.prior, self.summary = scene, model, prior, summary
-        self.progress = progress
-        # One pass waiting is enough to keep the model busy; each one waiting
-        # holds a whole pass's outputs.
+    def __init__(self, name: str, writer: _Writer):
+        super().__init__(name=name, daemon=True)
+        self.writer = writer
+        # One item waiting is enough to keep the model busy; each holds a whole pass.
         self.inbox: queue.Queue = queue.Queue(maxsize=1)
-        self.error: BaseException | None = None
-        self.image_digests: np.ndarray = np.zeros((len(scene.views), 32), np.uint8)
-        self.seams: Any = None  # a _ContextCheck, or a unit's UnitSeams
 
     def run(self) -> None:
         _lower_priority()
         while True:
             item = self.inbox.get()
             if item is None:
+                self.done()
                 return
-            if self.error is not None:
+            if self.writer.error is not None:
                 continue
             try:
-                if item[0] == "failed":
-                    self._fail(*item[1:])
-                else:
-                    self._write(*item[1:])
+                self.handle(item)
             except BaseException as exc:  # handed to the main thread
-                self.error = exc
+                self.writer.error = self.writer.error or exc
 
-    def _fail(self, i: int, reason: str, code: str) -> None:
-        self.prior.mark_failed(i, reason, code)
-        self.summary.failed[self.scene.views[i].name] = reason
+    def handle(self, item) -> None:
+        raise NotImplementedError
 
-    def _write(
-        self,
-        planned: Batch,
-        batch: Batch,
-        result: BatchResult,
-        masks: dict[int, np.ndarray | None],
-        write: list[int],
-    ) -> None:
-        """Write a pass's views; ``batch`` is the pass as run (``planned`` less unusable images)."""
-        result = self.model.finish(self.scene, batch, result)
-        offered = align_pass(
-            self.scene.views,
-            batch,
-            result,
-            self.model.depth_kind,
-            masks,
-            getattr(self.model, "alignment", "view"),
-        )
-        for i in write:
-            view = self.scene.views[i]
-            pred = result.predictions.get(i)
-            try:
-                if pred is None:
-                    raise ViewFailed("the model returned no prediction for this view")
-                check_prediction(pred, view.size, self.model.allows_nan)
-                out = finish_view(view, pred, self.model.depth_kind, masks.get(i), offered)
-            except ViewFailed as exc:
-                self._fail(i, str(exc), "prediction")
-                continue
-            self.prior.write_view(
-                i,
-                depth=out.depth,
-                depth_model=out.depth_model,
-                confidence=out.confidence,
-                confidence_raw=out.confidence_raw,
-                normal=out.normal,
-                alignment=out.alignment.as_array(),
-                alignment_method=out.alignment.code,
-                state={
-                    "method": out.method,
-                    "normal_source": "model" if pred.normal is not None else "depth",
-                    "image_sha256": self.image_digests[i],
-                    "unaligned_reason": out.alignment.reason or "",
-                },
+    def done(self) -> None:
+        pass
+
+
+class _PostProcess(_Stage):
+    """Finishes, aligns and post-processes passes (pure work: no store access)."""
+
+    def handle(self, item) -> None:
+        w = self.writer
+        if item[0] == "failed":
+            w.store.inbox.put(item)
+            return
+        planned, batch, result, masks, write = item[1:]
+        with w.gate.helper():
+            result = w.model.finish(w.scene, batch, result)
+            offered = align_pass(
+                w.scene.views,
+                batch,
+                result,
+                w.model.depth_kind,
+                masks,
+                getattr(w.model, "alignment", "view"),
             )
-            self.summary.methods[out.method] = self.summary.methods.get(out.method, 0) + 1
-            if self.model.depth_kind not in ("scene", "none"):
-                self.summary.unaligned[view.name] = out.alignment.reason
-            if self.seams is not None:
-                aligned = out.alignment.aligned
-                self.seams.own(i, np.asarray(out.depth, np.float32) if aligned else None)
-            self.summary.written += 1
-            if self.progress is not None:
-                self.progress(1)
-        if self.seams is not None:
-            self._check_context(planned, batch, result, masks, offered)
+        views: list[tuple[int, AlignedView | None, Any]] = []
+        for i in write:
+            with w.gate.helper():
+                views.append(self._view(i, result, masks, offered))
+        context = []
+        if w.seams is not None:
+            with w.gate.helper():
+                context = self._context(planned, batch, result, masks, offered)
+        # Outside any gated section: the store stage may be waiting for the model.
+        w.store.inbox.put(_Finished(planned, views, context))
 
-    def _check_context(self, planned, batch, result, masks, offered) -> None:
-        seams = self.seams
-        assert seams is not None
+    def done(self) -> None:
+        self.writer.store.inbox.put(None)
+
+    def _view(self, i: int, result: BatchResult, masks, offered):
+        w = self.writer
+        view = w.scene.views[i]
+        pred = result.predictions.get(i)
+        try:
+            if pred is None:
+                raise ViewFailed("the model returned no prediction for this view")
+            check_prediction(pred, view.size, w.model.allows_nan)
+            out = finish_view(view, pred, w.model.depth_kind, masks.get(i), offered)
+        except ViewFailed as exc:
+            return i, None, str(exc)
+        return i, out, pred.normal is not None
+
+    def _context(self, planned, batch, result, masks, offered) -> list[tuple[int, np.ndarray]]:
+        """The aligned depths of the pass's context views (views it runs, not writes)."""
+        w = self.writer
+        out = []
         for j in batch.run:
             pred = result.predictions.get(j)
             if j in planned.write or pred is None or pred.depth_model is None:
@@ -343,14 +274,106 @@ class _Writer(threading.Thread):
             if pred.confidence_raw is not None:
                 conf = normalize_confidence(pred.confidence_raw.astype(np.float32), masks.get(j))
             depth, alignment = align_view(
-                self.scene.views[j],
+                w.scene.views[j],
                 pred.depth_model.astype(np.float32),
-                self.model.depth_kind,
+                w.model.depth_kind,
                 conf,
                 offered,
             )
             if alignment.aligned:
-                seams.context(j, planned, np.asarray(depth, np.float32))
+                out.append((j, np.asarray(depth, np.float32)))
+        return out
+
+
+class _Store(_Stage):
+    """Writes finished passes into the prior, in order: every side effect is here."""
+
+    def handle(self, item) -> None:
+        w = self.writer
+        if isinstance(item, tuple):  # ("failed", index, reason, code)
+            w.fail(*item[1:])
+            return
+        for i, out, info in item.views:
+            if out is None:
+                w.fail(i, info, "prediction")
+                continue
+            with w.gate.helper():
+                self._write(i, out, model_normals=info)
+        if w.seams is not None:
+            for j, depth in item.context:
+                with w.gate.helper():
+                    w.seams.context(j, item.planned, depth)
+
+    def _write(self, i: int, out: AlignedView, *, model_normals: bool) -> None:
+        w = self.writer
+        w.prior.write_view(
+            i,
+            depth=out.depth,
+            depth_model=out.depth_model,
+            confidence=out.confidence,
+            confidence_raw=out.confidence_raw,
+            normal=out.normal,
+            alignment=out.alignment.as_array(),
+            alignment_method=out.alignment.code,
+            state={
+                "method": out.method,
+                "normal_source": "model" if model_normals else "depth",
+                "image_sha256": w.image_digests[i],
+                "unaligned_reason": out.alignment.reason or "",
+            },
+        )
+        summary = w.summary
+        summary.methods[out.method] = summary.methods.get(out.method, 0) + 1
+        if w.model.depth_kind not in ("scene", "none"):
+            summary.unaligned[w.scene.views[i].name] = out.alignment.reason
+        if w.seams is not None:
+            aligned = out.alignment.aligned
+            w.seams.own(i, np.asarray(out.depth, np.float32) if aligned else None)
+        summary.written += 1
+        if w.progress is not None:
+            w.progress(1)
+
+
+class _Writer:
+    """Aligns and writes finished passes behind the model, in two threads: a
+    post-process stage (finish, align, normals, confidence) and a store stage
+    (the prior's arrays, the summary, the seams), so that between two passes of
+    a CPU model a view's post-processing and the previous view's writes share
+    the cores. Both work in :class:`~priorbake.bake.gate.CoreGate` sections."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        model: PriorModel,
+        prior: PriorWriter,
+        summary: BakeSummary,
+        progress: Callable[[int], None] | None,
+        gate: CoreGate | None = None,
+    ):
+        self.scene, self.model, self.prior, self.summary = scene, model, prior, summary
+        self.progress = progress
+        self.gate = gate or CoreGate(False)
+        self.error: BaseException | None = None
+        self.image_digests: np.ndarray = np.zeros((len(scene.views), 32), np.uint8)
+        self.seams: Any = None  # a ContextCheck, or a unit's UnitSeams
+        self.post = _PostProcess("priorbake-postprocess", self)
+        self.store = _Store("priorbake-store", self)
+
+    @property
+    def inbox(self) -> queue.Queue:
+        return self.post.inbox
+
+    def start(self) -> None:
+        self.post.start()
+        self.store.start()
+
+    def join(self) -> None:
+        self.post.join()
+        self.store.join()
+
+    def fail(self, i: int, reason: str, code: str) -> None:
+        self.prior.mark_failed(i, reason, code)
+        self.summary.failed[self.scene.views[i].name] = reason
 
 
 def bake(
@@ -391,7 +414,8 @@ def bake(
     ) as pool:
         # The first pass decodes while the store is opened: it is read-only work,
         # and most bakes start with it (a resumed one drops it unused).
-        early = pool.submit(_decode, original, scene, model, batches[0]) if batches else None
+        gate = CoreGate(helpers_wait(model.runs_on_cpu))
+        early = pool.submit(_decode, original, scene, model, batches[0], gate) if batches else None
         digests = pool.submit(image_digests, original)
         try:
             return _bake(
@@ -410,6 +434,7 @@ def bake(
                 progress=progress,
                 on_start=on_start,
                 started=started,
+                gate=gate,
             )
         except OSError as exc:
             if exc.filename is None:  # zarr's writes name no file: the store is the one
@@ -434,6 +459,7 @@ def _bake(
     progress,
     on_start,
     started,
+    gate,
 ) -> BakeSummary:
     group_name = summary.prior
     inputs = scene_digests(original)
@@ -466,12 +492,12 @@ def _bake(
         summary.skipped = int(done.sum())
         if on_start is not None:
             on_start(to_write, summary.skipped)
-        writer = _Writer(scene, model, prior, summary, progress)
+        writer = _Writer(scene, model, prior, summary, progress, gate)
         writer.image_digests = images
         if model.depth_kind not in (DepthKind.SCENE, DepthKind.NONE) and any(
             set(b.run) - set(b.write) for b in batches
         ):
-            writer.seams = _ContextCheck(batches, prior, done)
+            writer.seams = ContextCheck(batches, prior, done)
         writer.start()
         try:
             try:
@@ -522,7 +548,7 @@ def _changed_images(prior: PriorWriter, images: np.ndarray) -> list[str]:
     return [prior.names[i] for i in changed]
 
 
-def _decode(original: Scene, scene: Scene, model: PriorModel, batch: Batch):
+def _decode(original: Scene, scene: Scene, model: PriorModel, batch: Batch, gate: CoreGate):
     """Decode a pass's images and let the model pre-process them (a decode thread).
 
     A view whose image cannot be used is left out of the pass and returned
@@ -531,7 +557,8 @@ def _decode(original: Scene, scene: Scene, model: PriorModel, batch: Batch):
     images, failed = {}, {}
     for i in batch.run:
         try:
-            images[i] = _load(original.views[i], scene.views[i].size)
+            with gate.helper():
+                images[i] = _load(original.views[i], scene.views[i].size)
         except InputError as exc:
             failed[i] = str(exc)
     if failed:
@@ -540,7 +567,10 @@ def _decode(original: Scene, scene: Scene, model: PriorModel, batch: Batch):
             write=[i for i in batch.write if i not in failed],
         )
     masks = {i: images[i].mask for i in batch.run}
-    prepared = model.prepare(scene, batch, images) if batch.write else None
+    prepared = None
+    if batch.write:
+        with gate.helper():
+            prepared = model.prepare(scene, batch, images)
     return masks, prepared, batch, failed
 
 
@@ -551,7 +581,9 @@ def _run_passes(original, scene, model, todo, writer, summary, prefetch, pool, e
         if k < len(todo):
             batch = todo[k][0]
             ready = early.pop(id(batch), None)
-            pending.append(ready or pool.submit(_decode, original, scene, model, batch))
+            pending.append(
+                ready or pool.submit(_decode, original, scene, model, batch, writer.gate)
+            )
 
     for k in range(max(1, prefetch)):
         submit(k)
@@ -566,7 +598,8 @@ def _run_passes(original, scene, model, todo, writer, summary, prefetch, pool, e
         write = [i for i in write if i not in failed]
         if prepared is None or not write:
             continue
-        result = model.run(scene, ran, prepared)
+        with writer.gate.model():
+            result = model.run(scene, ran, prepared)
         summary.seconds_in_model += float(result.seconds_in_model)
         del prepared
         writer.inbox.put(("pass", batch, ran, result, masks, write))
@@ -607,7 +640,9 @@ def bake_passes(
     ``prior.write_view``. ``seams`` (a :class:`priorbake.bake.seams.UnitSeams`)
     gains the context depths of the passes' aligned context views.
     """
-    writer = _Writer(scene, model, prior, summary, progress)
+    writer = _Writer(
+        scene, model, prior, summary, progress, CoreGate(helpers_wait(model.runs_on_cpu))
+    )
     writer.seams = seams
     # Only the views written here are hashed (a unit of a 50,000-view scene reads its own images).
     mine = sorted({i for _, write in todo for i in write})

@@ -1,8 +1,7 @@
 """Window seams: how much a view's depth from a pass where it was context differs from
 the depth written from its own pass.
 
-A serial bake measures them as it goes (:class:`priorbake.bake.pipeline`'s context
-check). Work units cannot share those per-view rows (two units may hold context
+A serial bake measures them as it goes (:class:`ContextCheck`). Work units cannot share those per-view rows (two units may hold context
 slots of one view), so each unit keeps the context thumbnails of its passes in
 its own record (:class:`UnitSeams`) and the store's finishing step fills the
 same state arrays from the records (:func:`finish_seams`), with the values a
@@ -13,11 +12,17 @@ from __future__ import annotations
 
 import base64
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from priorbake.cache.prior_writer import PriorWriter
+    from priorbake.models.base import Batch
+
 __all__ = [
     "THUMB",
+    "ContextCheck",
     "UnitSeams",
     "context_slots",
     "finish_seams",
@@ -151,3 +156,64 @@ def finish_seams(prior, records: list[dict]) -> dict:
         else:
             pending.clear(i)
     return {"windows": window_attrs(views, values.read, prior.names)}
+
+
+class ContextCheck:
+    """How much a view's aligned depth from a pass where it was context differs
+    from the depth written from its own pass: the seams between windows.
+
+    Each (view, pass where it is context) has a slot in two per-view state
+    arrays of the prior: ``state/context_disagreement`` (N, K) holds the value
+    once both depths are known, ``state/context_depth`` (N, K, 96, 96) holds a
+    context thumbnail until the view's own depth is written. Both live in the
+    store, so a resumed run ends with the figures of an uninterrupted one.
+    """
+
+    def __init__(self, batches: list[Batch], prior: PriorWriter, written: np.ndarray):
+        self.slots = context_slots(batches)
+        self.context_views = set(self.slots)
+        self.pass_index = {id(b): k for k, b in enumerate(batches)}
+        width = max(len(v) for v in self.slots.values())
+        self.values = prior.rows("context_disagreement", (width,), "float64")
+        self.pending = prior.rows("context_depth", (width, THUMB, THUMB), "float32")
+        self.prior = prior
+        self.written = written.copy()  # views whose own depth is in the store
+        self.thumbs: dict[int, np.ndarray | None] = {}
+
+    def _own(self, i: int) -> np.ndarray | None:
+        if i not in self.thumbs:
+            self.thumbs[i] = thumbnail(self.prior.read_map("depth", i)) if self.written[i] else None
+        return self.thumbs[i]
+
+    def _record(self, i: int, slot: int, value: float | None) -> None:
+        row = np.array(self.values.read(i), dtype=np.float64)
+        row[slot] = np.nan if value is None else value
+        self.values.write(i, row)
+
+    def own(self, i: int, depth: np.ndarray | None) -> None:
+        """View ``i``'s own depth was written (None: written without scene depth)."""
+        self.written[i] = True
+        if i not in self.context_views:
+            return
+        self.thumbs[i] = None if depth is None else thumbnail(depth)
+        pending = np.array(self.pending.read(i))
+        waiting = [s for s in range(len(self.slots[i])) if np.isfinite(pending[s]).any()]
+        own = self.thumbs[i]
+        if own is None or not waiting:
+            return
+        h, w = own.shape
+        for s in waiting:
+            self._record(i, s, relative_difference(pending[s, :h, :w], own))
+        self.pending.clear(i)
+
+    def context(self, i: int, batch: Batch, depth: np.ndarray) -> None:
+        slot = self.slots[i].index(self.pass_index[id(batch)])
+        thumb = thumbnail(depth)
+        own = self._own(i)
+        if own is not None:
+            self._record(i, slot, relative_difference(thumb, own))
+        elif not self.written[i]:
+            pending = np.array(self.pending.read(i))
+            pending[slot] = np.nan
+            pending[slot, : thumb.shape[0], : thumb.shape[1]] = thumb
+            self.pending.write(i, pending)

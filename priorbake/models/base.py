@@ -118,6 +118,12 @@ class PriorModel(ABC, Generic[StateT]):
     #: Whether NaN in a prediction means "no value here" rather than a failed view.
     allows_nan: bool = False
 
+    @property
+    def runs_on_cpu(self) -> bool:
+        """Whether the forward passes run on the CPU cores the bake loop's helper
+        threads use (they then wait while a pass runs: :mod:`priorbake.bake.gate`)."""
+        return True
+
     @abstractmethod
     def attrs(self) -> dict[str, Any]:
         """Provenance for ``priorbake_prior``: ``model``, ``weights`` ({file, sha256,

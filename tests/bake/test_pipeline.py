@@ -251,17 +251,18 @@ def test_decode_and_writer_threads_run_below_the_model(colmap_scene, monkeypatch
         return inner(view, size)
 
     monkeypatch.setattr(pipeline, "_load", recording_load)
-    original_write = pipeline._Writer._write
+    for stage in (pipeline._PostProcess, pipeline._Store):
 
-    def recording_write(self, *args):
-        seen["writer"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
-        return original_write(self, *args)
+        def recording_handle(self, item, original=stage.handle):
+            seen[self.name] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+            return original(self, item)
 
-    monkeypatch.setattr(pipeline._Writer, "_write", recording_write)
+        monkeypatch.setattr(stage, "handle", recording_handle)
     main = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
     scene = load_scene("dtu/scan1", tmp / "data")
     summary = bake(scene, load_model("depth-anything-v2", weights=weights), tmp / "c.zarr")
     assert summary.written == len(scene.views)
     expected = min(19, main + pipeline.HELPER_NICE)
-    assert seen and all(value == expected for value in seen.values()), (seen, main)
+    assert {"priorbake-postprocess", "priorbake-store"} <= set(seen), seen
+    assert all(value == expected for value in seen.values()), (seen, main)
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main

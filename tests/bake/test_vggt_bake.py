@@ -386,7 +386,7 @@ def test_context_views_report_how_much_windows_disagree(tmp_path):
 
 
 def test_context_check_measures_relative_difference(tmp_path):
-    from priorbake.bake.pipeline import _ContextCheck
+    from priorbake.bake.seams import ContextCheck
     from priorbake.cache import CacheWriter
     from priorbake.models.base import Batch
     from tests.cache.test_cache import ATTRS, make_scene
@@ -396,14 +396,14 @@ def test_context_check_measures_relative_difference(tmp_path):
     written = np.full((30, 40), 2.0, dtype=np.float32)
     with CacheWriter(tmp_path / "c.zarr", scene) as cw:
         pw = cw.prior("p", ATTRS)
-        check = _ContextCheck(batches, pw, pw.done)
+        check = ContextCheck(batches, pw, pw.done)
         check.context(0, batches[1], written * 1.1)  # seen as context before it is written
         pw.write_view(1, depth=written, depth_model=written)
         check.own(1, written)
         pw.write_view(0, depth=written, depth_model=written)
         check.own(0, written)
         # A resumed run: view 1 is in the store, its thumbnail is read back.
-        again = _ContextCheck(batches, pw, pw.done)
+        again = ContextCheck(batches, pw, pw.done)
         again.context(1, batches[0], written * 0.95)
         assert check.values.read(0)[0] == pytest.approx(0.1, rel=1e-5)
         assert again.values.read(1)[0] == pytest.approx(0.05, rel=1e-5)

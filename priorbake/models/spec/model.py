@@ -421,6 +421,10 @@ class SpecModel(PriorModel[SpecPass]):
         """Network size and content box for a view of ``view_size`` (w, h)."""
         return plan_input(self.spec.policy, self._onnx_hw, view_size)
 
+    @property
+    def runs_on_cpu(self) -> bool:
+        return self.session is None or self.session.provider == "CPUExecutionProvider"
+
     def attrs(self) -> dict:
         image = self.session.inputs[self.roles["image"]]
         static = self.static_input_size

@@ -357,6 +357,10 @@ class VGGTModel(PriorModel[VggtPass]):
             raise RuntimeError("this VGGT is a planner (no ONNX session): load it to run it")
         return self.session
 
+    @property
+    def runs_on_cpu(self) -> bool:
+        return self.session is None or self.session.provider == "CPUExecutionProvider"
+
     def attrs(self) -> dict:
         session = self._onnx()
         info = session.inputs[self.roles["images"]]
