@@ -34,6 +34,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import cProfile
 import pstats
 import shutil
@@ -45,6 +46,8 @@ import threading
 import time
 from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout
@@ -239,6 +242,74 @@ def _marginal_cpu(scene_dir: Path, weights: Path, cache: Path, rounds: int) -> l
     return per_view
 
 
+def _serial_view_cpu(scene_dir: Path, weights: Path, cache: Path, rounds: int) -> list[dict]:
+    """A view's work done one step after another in one (non-main) thread, as the
+    bake's helpers do it for the view, without them contending with each other:
+    per round, the median over the views of each step's thread CPU in seconds."""
+    from priorbake.bake.align import align_pass, check_prediction, finish_view
+    from priorbake.bake.pipeline import _load, prior_attrs
+    from priorbake.cache.writer import CacheWriter
+    from priorbake.models.base import Batch
+
+    scene = load_scene(str(scene_dir))
+    model = load_model("depth-anything-v2", weights=weights, device="cpu")
+    views = scene.views
+    rounds_out: list[dict] = []
+
+    def work() -> None:
+        for k in range(rounds + 1):  # the first round warms the caches and is dropped
+            shutil.rmtree(cache, ignore_errors=True)
+            steps: dict[str, list[float]] = {}
+
+            @contextlib.contextmanager
+            def step(name: str, into: dict = steps):
+                t0 = time.thread_time()
+                yield
+                into.setdefault(name, []).append(time.thread_time() - t0)
+
+            with CacheWriter(cache / "x.zarr", scene, scene_attrs={}) as writer:
+                prior = writer.prior("p", prior_attrs(model), has_depth=True, has_confidence=False)
+                for i, view in enumerate(views):
+                    batch = Batch(run=[i], write=[i])
+                    with step("decode"):
+                        images = {i: _load(view, view.size)}
+                    with step("pre-process"):
+                        prepared = model.prepare(scene, batch, images)
+                    with step("session.run"):
+                        result = model.run(scene, batch, prepared)
+                    with step("output to view"):
+                        result = model.finish(scene, batch, result)
+                    offered = align_pass(views, batch, result, model.depth_kind, {i: None}, "view")
+                    pred = result.predictions[i]
+                    with step("checks"):
+                        check_prediction(pred, view.size, False)
+                    with step("align + normals"):
+                        out = finish_view(view, pred, model.depth_kind, None, offered)
+                    with step("write (cast, encode, crc32c, files, state)"):
+                        prior.write_view(
+                            i,
+                            depth=out.depth,
+                            depth_model=out.depth_model,
+                            normal=out.normal,
+                            alignment=out.alignment.as_array(),
+                            alignment_method=out.alignment.code,
+                            state={
+                                "method": out.method,
+                                "normal_source": "depth",
+                                "image_sha256": np.zeros(32, np.uint8),
+                                "unaligned_reason": out.alignment.reason or "",
+                            },
+                        )
+            if k:
+                rounds_out.append({name: statistics.median(v) for name, v in steps.items()})
+
+    # Blosc runs single-threaded outside the main thread, as in the bake's store thread.
+    thread = threading.Thread(target=work)
+    thread.start()
+    thread.join()
+    return rounds_out
+
+
 def cpu_outside(tmp: Path, scene: Path, pairs: int) -> dict:
     # The images encode inverse depth and the trivial model maps it back to a
     # disparity, so every view's sparse fit is accepted and every step (fit,
@@ -247,6 +318,7 @@ def cpu_outside(tmp: Path, scene: Path, pairs: int) -> dict:
     da2_model(trivial, scale=2.0, offset=0.3)
     prof = profile_bake(scene, trivial, tmp / f"profiled-{scene.name}")
     marginal = _marginal_cpu(scene, trivial, tmp / f"marginal-{scene.name}", pairs)
+    serial = _serial_view_cpu(scene, trivial, tmp / f"serial-{scene.name}", pairs)
     shapes = input_shapes(scene, trivial)
     cache = tmp / f"cache-trivial-{scene.name}"
     env = env_with(str(ROOT))
@@ -258,6 +330,7 @@ def cpu_outside(tmp: Path, scene: Path, pairs: int) -> dict:
     )
     res["profile"] = prof
     res["marginal"] = marginal
+    res["serial"] = serial
     return res
 
 
@@ -273,6 +346,15 @@ def print_cpu_outside(c: dict, what: str) -> None:
         f"  a view's CPU in a bake, unprofiled (bake of every view - bake of 4, all threads): "
         f"{_span(marginal, '{:.1f}')} ms/view = {_span([m / p['mp'] for m in marginal], '{:.1f}')} "
         f"ms/MP (target <= 40)"
+    )
+    serial = c["serial"]
+    totals = [sum(r.values()) * 1000 for r in serial]
+    best = min(range(len(serial)), key=lambda k: totals[k])
+    print(
+        f"  a view's work, step after step in one thread (median over the views; rounds "
+        f"{_span(totals, '{:.1f}')} ms/view = {_span([t / p['mp'] for t in totals], '{:.1f}')} ms/MP, "
+        f"target <= 40); the quietest round: "
+        + ", ".join(f"{step} {sec * 1000:.1f}" for step, sec in serial[best].items())
     )
     print("  profile (cProfile on each thread's CPU clock; the profiler adds its own cost):")
     outside = 0.0
