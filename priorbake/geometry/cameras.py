@@ -94,20 +94,42 @@ def relative_pose(
     return R, dst[:, 3] - R @ src[:, 3]
 
 
+#: Up to this many views the nearest centres are found by brute force: importing scipy's
+#: k-d tree alone takes ~0.3 s; every pair of 1,024 views takes ~0.1 s (4,000: 1.6 s).
+_BRUTE_FORCE_VIEWS = 1024
+
+
+def _block_rows(n_views: int) -> int:
+    """Rows of a block of pairs: about 2**17 pairs, a few MB, not the (V, V) matrix."""
+    return max(1, 2**17 // n_views)
+
+
 def neighbour_baseline(centres: np.ndarray) -> float:
     """The median distance from a camera centre to its nearest other centre (1.0 if degenerate).
 
     Args:
         centres: (V, 3) float64 camera centres.
     """
-    from scipy.spatial import cKDTree
-
+    centres = np.asarray(centres, dtype=np.float64)
+    check_shape("centres", centres, "V 3")
     if centres.shape[0] < 2:
         return 1.0
-    _, idx = cKDTree(centres).query(centres, k=2)
-    # The nearest other centre; with duplicate centres the query may list self second.
-    other = np.where(idx[:, 0] == np.arange(len(centres)), idx[:, 1], idx[:, 0])
-    baseline = float(np.median(np.linalg.norm(centres - centres[other], axis=-1)))
+    if centres.shape[0] <= _BRUTE_FORCE_VIEWS:
+        nearest = np.empty(len(centres))
+        step = _block_rows(len(centres))
+        for start in range(0, len(centres), step):
+            block = centres[start : start + step]
+            dist = np.linalg.norm(block[:, None, :] - centres[None, :, :], axis=-1)
+            dist[np.arange(len(block)), np.arange(start, start + len(block))] = np.inf
+            nearest[start : start + len(block)] = dist.min(axis=1)
+    else:
+        from scipy.spatial import cKDTree
+
+        _, idx = cKDTree(centres).query(centres, k=2)
+        # The nearest other centre; with duplicate centres the query may list self second.
+        other = np.where(idx[:, 0] == np.arange(len(centres)), idx[:, 1], idx[:, 0])
+        nearest = np.linalg.norm(centres - centres[other], axis=-1)
+    baseline = float(np.median(nearest))
     return baseline if np.isfinite(baseline) and baseline > 0 else 1.0
 
 
@@ -146,10 +168,11 @@ def view_neighbours(cam_from_world: np.ndarray, k: int, *, chunk: int = 4096) ->
     (1 - cos, doubled), so that cameras side by side but looking away from each
     other are not neighbours. Ties break by index, so the result is deterministic.
 
-    A k-d tree of the centres gives each view its nearest centres; since the
-    angle term is >= 0, a candidate list is complete once its k-th best
-    distance is below the centre distance of the farthest candidate (else
-    the list is doubled). Memory is O(V k), not V x V.
+    Up to 1,024 views every pair is scored, in blocks of rows. Above, a k-d
+    tree of the centres gives each view its nearest centres; since the angle
+    term is >= 0, a candidate list is complete once its k-th best distance is
+    below the centre distance of the farthest candidate (else the list is
+    doubled). Memory is O(V k), not V x V.
 
     Args:
         cam_from_world: (V, 3, 4) float.
@@ -158,8 +181,6 @@ def view_neighbours(cam_from_world: np.ndarray, k: int, *, chunk: int = 4096) ->
     Returns:
         (V, min(k, V - 1)) int64 view indices, nearest first.
     """
-    from scipy.spatial import cKDTree
-
     centres = camera_centers(cam_from_world)
     n_views = centres.shape[0]
     k = int(min(max(k, 0), n_views - 1))
@@ -167,8 +188,21 @@ def view_neighbours(cam_from_world: np.ndarray, k: int, *, chunk: int = 4096) ->
         return np.zeros((n_views, 0), dtype=np.int64)
     baseline = neighbour_baseline(centres)
     axes = optical_axes(cam_from_world)
-    tree = cKDTree(centres)
     out = np.empty((n_views, k), dtype=np.int64)
+    if n_views <= _BRUTE_FORCE_VIEWS:
+        # Every pair, scored as below, in blocks of rows (the same order: score, then index).
+        cols = np.arange(n_views)
+        step = _block_rows(n_views)
+        for lo in range(0, n_views, step):
+            rows = np.arange(lo, min(lo + step, n_views))
+            score = neighbour_scores(centres, axes, baseline, rows[:, None], cols[None, :])
+            score[np.arange(len(rows)), rows] = np.inf
+            idx = np.broadcast_to(cols, score.shape)
+            out[rows] = np.lexsort((idx, score), axis=1)[:, :k]
+        return out
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(centres)
     for lo in range(0, n_views, chunk):
         rows = np.arange(lo, min(lo + chunk, n_views))
         m = min(n_views, max(2 * k + 1, k + 16))

@@ -320,3 +320,25 @@ def test_normals_of_overflowed_depth_are_nan_without_a_warning():
     assert np.isfinite(normal[1, 1]).all()
     flipped = orient_normals(np.where(np.isinf(depth)[..., None], np.inf, normal), K)
     assert np.isinf(flipped[4, 5]).all()
+
+
+@pytest.mark.parametrize("n_views", [2, 7, 600])
+def test_brute_force_neighbours_equal_the_kd_tree(monkeypatch, n_views):
+    """Small scenes skip scipy's k-d tree (its import alone takes ~0.3 s): the same
+    baseline and the same neighbours, ties (duplicate cameras) broken by index."""
+    from priorbake.geometry import cameras
+
+    rng = np.random.default_rng(n_views)
+    centres = rng.normal(size=(n_views, 3))
+    if n_views > 2:
+        centres[1] = centres[0]  # a duplicate camera
+    R = np.stack([np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(n_views)])
+    cam_from_world = np.concatenate([R, -(R @ centres[..., None])], axis=2)
+    brute = (cameras.neighbour_baseline(centres), cameras.view_neighbours(cam_from_world, k=4))
+    monkeypatch.setattr(cameras, "_BRUTE_FORCE_VIEWS", 0)
+    tree = (cameras.neighbour_baseline(centres), cameras.view_neighbours(cam_from_world, k=4))
+    assert brute[0] == pytest.approx(tree[0], rel=1e-12)
+    np.testing.assert_array_equal(brute[1], tree[1])
+    # hand-computed: centres on a line at 0, 1, 3 -> nearest distances 1, 1, 2 -> median 1
+    line = np.array([[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]])
+    assert cameras.neighbour_baseline(line) == 1.0
