@@ -44,6 +44,9 @@ def test_the_model_waits_for_a_helper_section_begun_and_keeps_new_ones_out():
             events.append("model ends")
 
     runner = _in_thread(model)
+    deadline = time.monotonic() + 5
+    while not gate._model and time.monotonic() < deadline:  # the pass asks for the cores
+        time.sleep(0.001)
     time.sleep(0.05)
     assert events == []  # the pass waits for the section already begun
     second = _in_thread(lambda: (gate.helper().__enter__(), events.append("helper 2 enters")))
@@ -90,31 +93,37 @@ def test_helpers_wait_on_the_cpu_unless_told(monkeypatch, env, on_cpu, expected)
 
 @pytest.mark.parametrize("mode, overlaps", [("wait", False), ("overlap", True)])
 def test_no_helper_work_runs_during_a_cpu_pass(tmp_path, monkeypatch, mode, overlaps):
-    """Decoding and writing are recorded; a pass lasts 60 ms, long enough for the next
-    view's decode and the last view's writes to run beside it when nothing stops them."""
+    """Decoding and writing are watched while a pass runs. Waiting, a pass sleeps 60 ms,
+    long enough for the next view's decode and the last view's writes to run beside it
+    if nothing stopped them; overlapping, a pass waits (up to 2 s) for one of them."""
     write_colmap_scene(tmp_path / "scene", n_views=6, size=(64, 48), image_mode="inverse_depth")
     weights = tmp_path / "da2.onnx"
     da2_model(weights, scale=2.0, offset=0.3)
     model = load_model("depth-anything-v2", weights=weights, device="cpu")
     assert model.runs_on_cpu
     monkeypatch.setenv("PRIORBAKE_HELPERS", mode)
-    running = threading.Event()
+    running, seen = threading.Event(), threading.Event()
     during: list[str] = []
     run, load, write_view = model.run, pipeline._load, PriorWriter.write_view
 
     def slow_run(*args, **kwargs):
         running.set()
         try:
-            time.sleep(0.06)
+            if overlaps:
+                seen.wait(2)
+            else:
+                time.sleep(0.06)
             return run(*args, **kwargs)
         finally:
             running.clear()
 
     def watched(name, fn):
         def inner(*args, **kwargs):
+            was = running.is_set()
             out = fn(*args, **kwargs)
-            if running.is_set():
+            if was or running.is_set():
                 during.append(name)
+                seen.set()
             return out
 
         return inner
