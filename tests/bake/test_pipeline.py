@@ -239,6 +239,7 @@ def test_scale_stores_smaller_maps_with_scaled_K(colmap_scene):
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread priorities are Linux-only")
 def test_decode_and_writer_threads_run_below_the_model(colmap_scene, monkeypatch):
     import priorbake.bake.pipeline as pipeline
+    import priorbake.bake.stages as stages
 
     _, weights, tmp = colmap_scene
     seen: dict[str, int] = {}
@@ -251,7 +252,7 @@ def test_decode_and_writer_threads_run_below_the_model(colmap_scene, monkeypatch
         return inner(view, size)
 
     monkeypatch.setattr(pipeline, "_load", recording_load)
-    for stage in (pipeline._PostProcess, pipeline._Store):
+    for stage in (stages._PostProcess, stages._Store):
 
         def recording_handle(self, item, original=stage.handle):
             seen[self.name] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
@@ -262,7 +263,7 @@ def test_decode_and_writer_threads_run_below_the_model(colmap_scene, monkeypatch
     scene = load_scene("dtu/scan1", tmp / "data")
     summary = bake(scene, load_model("depth-anything-v2", weights=weights), tmp / "c.zarr")
     assert summary.written == len(scene.views)
-    expected = min(19, main + pipeline.HELPER_NICE)
+    expected = min(19, main + stages.HELPER_NICE)
     assert {"priorbake-postprocess", "priorbake-store"} <= set(seen), seen
     assert all(value == expected for value in seen.values()), (seen, main)
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main
