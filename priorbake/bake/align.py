@@ -304,6 +304,30 @@ def _positive(depth: np.ndarray) -> np.ndarray:
         return np.where(ok, depth, np.float32(np.nan))
 
 
+def _scene_depth(
+    depth_model: np.ndarray, scale: float, shift: float, depth_kind: str
+) -> np.ndarray:
+    """``_positive(apply_scale_shift(...))`` of a float32 map in one buffer.
+
+    The same numbers: a disparity whose fit is not positive inverts to a
+    negative value, -inf, +inf (0) or 0 (inf), and all of them fail
+    ``0 < depth < inf`` as they fail the fit's ``> 0`` test. Five passes over
+    the map instead of eleven (a bake does this for every view).
+    """
+    if depth_model.dtype != np.float32:
+        return _positive(apply_scale_shift(depth_model, scale, shift, depth_kind))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        depth = np.multiply(depth_model, np.float32(scale))
+        depth += np.float32(shift)
+        if depth_kind == "disparity":
+            np.divide(np.float32(1.0), depth, out=depth)
+        bad = depth < np.inf
+        np.logical_not(bad, out=bad)
+        bad |= ~(depth > 0)
+    depth[bad] = np.nan
+    return depth
+
+
 def align_to_sparse(
     depth_model: np.ndarray, depth_kind: str, view: View, confidence: np.ndarray | None
 ) -> tuple[np.ndarray, Alignment]:
@@ -343,7 +367,7 @@ def align_to_sparse(
     except InputError as exc:
         raise FitRejected(str(exc)) from None
     accept_fit(scale, rmse_fit, target, inliers, weights, space)
-    depth = _positive(apply_scale_shift(depth_model, scale, shift, depth_kind))
+    depth = _scene_depth(depth_model, scale, shift, depth_kind)
     at_points = sample_bilinear(depth, xy[inliers])
     ok = np.isfinite(at_points)
     rmse = (

@@ -363,11 +363,17 @@ class ChunkWriter(_DirectChunks):
 
     def _replace(self, index: int, encoded: bytes) -> None:
         path = self.path(index)
-        path.parent.mkdir(parents=True, exist_ok=True)
         # Write then rename, so an interrupted write never leaves half a chunk.
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
-            with open(tmp, "wb") as f:
+            try:
+                f = open(tmp, "wb")
+            except FileNotFoundError:
+                # The chunk's folder is made on first use only: a mkdir before
+                # every chunk cost more than writing most of them.
+                path.parent.mkdir(parents=True, exist_ok=True)
+                f = open(tmp, "wb")
+            with f:
                 f.write(encoded)
                 if self.crc:
                     f.write(google_crc32c.value(encoded).to_bytes(4, "little"))

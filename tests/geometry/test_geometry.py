@@ -342,3 +342,32 @@ def test_brute_force_neighbours_equal_the_kd_tree(monkeypatch, n_views):
     # hand-computed: centres on a line at 0, 1, 3 -> nearest distances 1, 1, 2 -> median 1
     line = np.array([[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]])
     assert cameras.neighbour_baseline(line) == 1.0
+
+
+@pytest.mark.parametrize("block_rows", [1, 5, 46, 1000])
+def test_normals_in_blocks_of_rows_equal_the_whole_map(monkeypatch, block_rows):
+    """The float32 kernel works in blocks of rows (cache-sized scratch): a NaN on
+    a block's edge row spoils its four neighbours in the blocks on both sides, and
+    every block gives the plane's exact normal and the general path's numbers."""
+    from priorbake.geometry import normals as normals_module
+
+    normal = np.array([0.3, -0.4, -1.0])
+    normal /= np.linalg.norm(normal)
+    depth = _plane_depth(normal, -3.0).astype(np.float32)
+    depth[6, 20] = np.nan  # with 5-row blocks (rows 1-5, 6-10, ...), the first row of one
+    monkeypatch.setattr(normals_module, "_BLOCK_PIXELS", block_rows * (SIZE[0] - 2))
+    n = normals_from_depth(depth, K)
+    bad = {(6, 20), (5, 20), (7, 20), (6, 19), (6, 21)}
+    for i, j in bad:
+        assert np.isnan(n[i, j]).all(), (i, j)
+    good = np.ones((48, 64), bool)
+    good[[0, -1]] = good[:, [0, -1]] = False
+    for i, j in bad:
+        good[i, j] = False
+    # float32 depth of the plane is off by up to half an ulp: 100 x float32's eps
+    tol = 100 * np.finfo(np.float32).eps
+    np.testing.assert_allclose(n[good], np.broadcast_to(normal, (good.sum(), 3)), atol=tol)
+    # float64 depth takes the general path (rays times depth, then the cross product)
+    general = normals_from_depth(depth.astype(np.float64), K)
+    np.testing.assert_array_equal(np.isnan(n), np.isnan(general))
+    np.testing.assert_allclose(n[good], general[good], atol=tol)
