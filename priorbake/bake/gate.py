@@ -12,6 +12,12 @@ and the next pass waits only for the sections already begun. With the model
 on a GPU the helpers overlap it as before: the cores are theirs.
 
 ``PRIORBAKE_HELPERS=overlap`` (or ``wait``) overrides the choice, for comparisons.
+
+OpenCV's own worker pool is off while a bake runs (:func:`opencv_in_callers`):
+the bake's threads already keep the cores busy, and after every call
+(a resize, a cast) the pool's workers spin for more work: 150,000
+``sched_yield`` calls in four bakes of 24 views (2,500 without the pool), about
+2 ms of CPU a view.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import os
 import threading
 from collections.abc import Iterator
 
-__all__ = ["HELPERS_MODES", "CoreGate", "helpers_wait"]
+__all__ = ["HELPERS_MODES", "CoreGate", "helpers_wait", "opencv_in_callers"]
 
 #: ``wait``: helpers wait while the model runs; ``overlap``: they run beside it.
 HELPERS_MODES = ("wait", "overlap")
@@ -33,6 +39,22 @@ def helpers_wait(model_on_cpu: bool) -> bool:
     if mode in HELPERS_MODES:
         return mode == "wait"
     return model_on_cpu
+
+
+@contextlib.contextmanager
+def opencv_in_callers() -> Iterator[None]:
+    """Run OpenCV's functions in the calling thread only, then restore its thread count.
+
+    The setting is OpenCV's, for the whole process (``cv2.setNumThreads``).
+    """
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
 
 
 class CoreGate:

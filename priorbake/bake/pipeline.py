@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from priorbake.bake.gate import CoreGate, helpers_wait
+from priorbake.bake.gate import CoreGate, helpers_wait, opencv_in_callers
 from priorbake.bake.provenance import image_digests, scene_digests
 from priorbake.bake.seams import ContextCheck, window_attrs
 from priorbake.bake.stages import Writer, lower_priority
@@ -169,9 +169,12 @@ def bake(
     batches = model.plan(scene)
     group_name = name or model.name
     summary = BakeSummary(Path(cache_path), group_name, model.name, total=len(scene.views))
-    with ThreadPoolExecutor(
-        max_workers=2, thread_name_prefix="priorbake-decode", initializer=lower_priority
-    ) as pool:
+    with (
+        opencv_in_callers(),
+        ThreadPoolExecutor(
+            max_workers=2, thread_name_prefix="priorbake-decode", initializer=lower_priority
+        ) as pool,
+    ):
         # The first pass decodes while the store is opened: it is read-only work,
         # and most bakes start with it (a resumed one drops it unused).
         gate = CoreGate(helpers_wait(model.runs_on_cpu))

@@ -153,3 +153,36 @@ def test_both_modes_write_the_same_store(tmp_path, monkeypatch):
         a, b = priors["wait"][i], priors["overlap"][i]
         for key in ("depth", "depth_model", "normal"):
             np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+
+
+def test_opencv_runs_in_the_bake_threads_and_gets_its_pool_back(tmp_path, monkeypatch):
+    """While a bake runs, OpenCV has no worker pool of its own (its workers spun for
+    work after every resize); after it, also one that fails, the count is as before."""
+    import cv2
+
+    from priorbake.bake.gate import opencv_in_callers
+
+    write_colmap_scene(tmp_path / "scene", n_views=3, size=(64, 48), image_mode="inverse_depth")
+    weights = tmp_path / "da2.onnx"
+    da2_model(weights, scale=2.0, offset=0.3)
+    model = load_model("depth-anything-v2", weights=weights, device="cpu")
+    seen: list[int] = []
+    load = pipeline._load
+
+    def counted(*args, **kwargs):
+        seen.append(cv2.getNumThreads())
+        return load(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "_load", counted)
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(2)
+    try:
+        summary = pipeline.bake(load_scene(str(tmp_path / "scene")), model, tmp_path / "c.zarr")
+        assert summary.written == 3 and seen == [1, 1, 1]
+        assert cv2.getNumThreads() == 2
+        with pytest.raises(RuntimeError, match="stop"), opencv_in_callers():
+            assert cv2.getNumThreads() == 1
+            raise RuntimeError("stop")
+        assert cv2.getNumThreads() == 2
+    finally:
+        cv2.setNumThreads(before)
