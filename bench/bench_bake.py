@@ -303,10 +303,14 @@ def _serial_view_cpu(scene_dir: Path, weights: Path, cache: Path, rounds: int) -
             if k:
                 rounds_out.append({name: statistics.median(v) for name, v in steps.items()})
 
-    # Blosc runs single-threaded outside the main thread, as in the bake's store thread.
-    thread = threading.Thread(target=work)
-    thread.start()
-    thread.join()
+    # Blosc runs single-threaded outside the main thread, as in the bake's store thread;
+    # OpenCV without its pool, as in a bake (priorbake/bake/gate.py).
+    from priorbake.bake.gate import opencv_in_callers
+
+    with opencv_in_callers():
+        thread = threading.Thread(target=work)
+        thread.start()
+        thread.join()
     return rounds_out
 
 

@@ -98,10 +98,13 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return out
 
 
-#: Pixels per block of the separable kernel: its seven float32 scratch rows then
-#: stay in a core's L2 cache (about 1 MiB here) instead of streaming 4 MB
-#: temporaries through memory for every step (2-3 x faster at 1 MP, measured).
-_BLOCK_PIXELS = 1 << 15
+#: Pixels per block of the separable kernel. Its seven float32 scratch blocks
+#: (3.5 MB) stay in the cache instead of streaming 4 MB temporaries through
+#: memory for every step (2-3 x faster at 1 MP, measured); numpy hands the GIL
+#: to the bake's other threads once per step and block, and in a bake on 2
+#: cores fewer, larger blocks cost less (a view's CPU, medians of 6: 32k
+#: pixels 47 ms, 64k 46, 128k 43, 256k 44).
+_BLOCK_PIXELS = 1 << 17
 
 
 def _normals_separable(depth: np.ndarray, K: np.ndarray, axes, out: np.ndarray) -> None:
@@ -120,7 +123,7 @@ def _normals_separable(depth: np.ndarray, K: np.ndarray, axes, out: np.ndarray) 
     h, w = depth.shape
     x = axes[0][1:-1].astype(np.float32)[None, :]
     y_all = axes[1].astype(np.float32)
-    rows = max(1, _BLOCK_PIXELS // (w - 2))
+    rows = max(1, min(h - 2, _BLOCK_PIXELS // (w - 2)))
     scratch = np.empty((7, rows, w - 2), dtype=np.float32)
     bad_scratch = np.empty((2, rows, w - 2), dtype=bool)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
