@@ -320,7 +320,6 @@ def cpu_outside(tmp: Path, scene: Path, pairs: int) -> dict:
     # normals from the aligned depth, all arrays) runs as with a real model.
     trivial = tmp / "trivial.onnx"
     da2_model(trivial, scale=2.0, offset=0.3)
-    prof = profile_bake(scene, trivial, tmp / f"profiled-{scene.name}")
     marginal = _marginal_cpu(scene, trivial, tmp / f"marginal-{scene.name}", pairs)
     serial = _serial_view_cpu(scene, trivial, tmp / f"serial-{scene.name}", pairs)
     shapes = input_shapes(scene, trivial)
@@ -332,7 +331,6 @@ def cpu_outside(tmp: Path, scene: Path, pairs: int) -> dict:
         floor=lambda: run_timed(floor_command(str(trivial), "image", shapes), env=env),
         before=lambda: shutil.rmtree(cache, ignore_errors=True),
     )
-    res["profile"] = prof
     res["marginal"] = marginal
     res["serial"] = serial
     return res
@@ -509,7 +507,8 @@ def main() -> None:
         if "cpu" not in skip:
             # JPEG as most captures are (COLMAP, Tanks and Temples), and 16-bit PNG,
             # whose decode alone costs ~20 ms/MP.
-            for fmt, what in (("jpg", "8-bit JPEGs"), ("png", "16-bit PNGs")):
+            measured = {}
+            for fmt in ("jpg", "png"):
                 aligned_scene = tmp / f"scene-inverse-depth-{fmt}"
                 write_colmap_scene(
                     aligned_scene,
@@ -519,7 +518,16 @@ def main() -> None:
                     image_mode="inverse_depth",
                     image_format=fmt,
                 )
-                print_cpu_outside(cpu_outside(tmp, aligned_scene, args.pairs), what)
+                measured[fmt] = cpu_outside(tmp, aligned_scene, args.pairs)
+            # The profiled bakes last: a thread one starts that outlives it (zarr's
+            # event loop) stays profiled, which put 10-15 ms a view on later bakes.
+            trivial = tmp / "trivial.onnx"
+            for fmt, what in (("jpg", "8-bit JPEGs"), ("png", "16-bit PNGs")):
+                aligned_scene = tmp / f"scene-inverse-depth-{fmt}"
+                measured[fmt]["profile"] = profile_bake(
+                    aligned_scene, trivial, tmp / f"profiled-{fmt}"
+                )
+                print_cpu_outside(measured[fmt], what)
         if "imports" not in skip:
             trivial = tmp / "trivial.onnx"
             da2_model(trivial)

@@ -179,6 +179,8 @@ def check_prediction(pred: ViewPrediction, size: tuple[int, int], allows_nan: bo
         if data.shape != expected:
             raise ViewFailed(f"model {key} has shape {data.shape}, expected {expected}")
         finite = np.isfinite(data)
+        if finite.all():  # the common case: one pass over the map
+            continue
         if np.isinf(data).any():
             raise ViewFailed(f"model output {key} has Inf at {int(np.isinf(data).sum())} pixels")
         if not finite.all() and (not allows_nan or not finite.any()):
@@ -594,7 +596,10 @@ def finish_view(
     confidence = None
     if pred.confidence_raw is not None:
         confidence = normalize_confidence(pred.confidence_raw.astype(np.float32), mask)
-    depth_model = None if pred.depth_model is None else pred.depth_model.astype(np.float32)
+    # A float32 map is used as it is (a copy cost a pass over the map for every view).
+    depth_model = (
+        None if pred.depth_model is None else pred.depth_model.astype(np.float32, copy=False)
+    )
     depth, alignment = None, Alignment("none", reason="the model predicts no depth")
     if depth_model is not None:
         depth, alignment = align_view(view, depth_model, depth_kind, confidence, offered)
