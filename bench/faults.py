@@ -398,11 +398,22 @@ def inputs(work: Path) -> None:
     ]
     rows = []
 
-    def check(label, args, expect, *, before=None, pre=None, signal_after=None, done_at_least=None):
+    def check(label, args, expect, *, before=None, pre=None, signal_after=None, done_at_least=None,
+              signal_at=None):  # fmt: skip
         proc = priorbake(args, work)
         if signal_after is not None:
             time.sleep(signal_after[1])
             proc.send_signal(signal_after[0])
+        if signal_at is not None:  # (signal, store, views): once that many views are done
+            sig, store, n = signal_at
+            while proc.poll() is None:
+                try:
+                    if int(open_cache(store).prior("depth-anything-v2").done.sum()) >= n:
+                        break
+                except Exception:
+                    pass
+                time.sleep(0.005)
+            proc.send_signal(sig)
         code, out, err = finish(proc)
         line = (out + err).strip().splitlines()[-1] if (out + err).strip() else ""
         good = code == expect and line.startswith("Error: ") and "Traceback" not in out + err
@@ -439,21 +450,35 @@ def inputs(work: Path) -> None:
         130,
         signal_after=(signal.SIGINT, 0.4),
     )
-    t = time.monotonic()
-    finish(priorbake([*base, "--cache-dir", "timing"], work))
-    wall = time.monotonic() - t
+    # Mid-bake: once 2 of the 6 views are done (a fraction of a timed run's wall
+    # landed after the last view once bakes got faster).
     check(
         "SIGTERM mid-bake",
         [*base, "--cache-dir", "sig3"],
         143,
-        signal_after=(signal.SIGTERM, 0.8 * wall),
+        signal_at=(signal.SIGTERM, work / "sig3" / "dtu" / "b.zarr", 2),
     )
     check(
         "SIGINT mid-bake",
         [*base, "--cache-dir", "sig4"],
         130,
-        signal_after=(signal.SIGINT, 0.8 * wall),
+        signal_at=(signal.SIGINT, work / "sig4" / "dtu" / "b.zarr", 2),
     )
+    # SIGTERM around the end, the last instants in the interpreter's teardown: the
+    # command's own exit code (0) or 143 with the line, never "killed by SIGTERM".
+    t = time.monotonic()
+    finish(priorbake([*base, "--cache-dir", "timing"], work))
+    wall = time.monotonic() - t
+    ends = []
+    for k in range(12):
+        proc = priorbake([*base, "--cache-dir", f"end{k}"], work)
+        time.sleep((0.7 + 0.4 * k / 11) * wall)
+        proc.send_signal(signal.SIGTERM)
+        code, out, err = finish(proc)
+        line = (out + err).strip().splitlines()[-1] if (out + err).strip() else ""
+        ends.append(code == 0 or (code == 143 and line.startswith("Error: terminated")))
+    codes = f"{sum(ends)} of {len(ends)} ended with exit 0 or 143 and the line"
+    rows.append(("SIGTERM at 12 instants around the end of a run", all(ends), 0, codes))
     # Bad images: a garbled JPEG and a truncated PNG in the middle of the scene.
     import cv2
 

@@ -101,4 +101,20 @@ def main() -> None:
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(exc.code)
+        _hold_signals_for_teardown()
         raise
+    _hold_signals_for_teardown()
+
+
+def _hold_signals_for_teardown() -> None:
+    """The command is done (its work committed, its lines printed): SIGINT and SIGTERM
+    are ignored for the interpreter's teardown, so that one landing there leaves the
+    process with the command's own exit code. CPython puts the default action back for
+    a signal with a Python handler as it shuts down (not for an ignored one), and its
+    teardown (modules, onnxruntime's session, threads) took ~0.15 s after a bake: a
+    SIGTERM in that window ended a finished bake as "killed by SIGTERM" without a line
+    (8 of 30 signals sent near the end of a 6-view run). The disposition, not a signal
+    mask, because a mask is per thread and any other thread would take the signal.
+    SIGKILL still ends a teardown that hangs."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)

@@ -219,3 +219,24 @@ def test_sigterm_mid_bake_keeps_the_views_and_resumes(tmp_path):
     again = _cli(args, tmp_path)
     out, err = again.communicate(timeout=300)
     assert again.returncode == 0 and f"resuming: {n_done} views already done" in err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_after_the_command_is_done_keeps_its_exit_code(tmp_path, sig):
+    """A signal that lands in the interpreter's teardown, after the command's work and
+    lines are out (~0.15 s after a bake, when CPython has put the default action back
+    for handled signals), is ignored: the exit code is the command's, with no traceback.
+    The teardown is reached through atexit, which runs inside it."""
+    code = (
+        "import atexit, os, signal, sys, time\n"
+        f"atexit.register(lambda: (os.kill(os.getpid(), {int(sig)}), time.sleep(0.3)))\n"
+        "sys.argv = ['priorbake', 'models']\n"
+        "from priorbake.entry import main\n"
+        "main()\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr, proc.stderr
+    assert "depth-anything-v2" in proc.stdout
