@@ -99,6 +99,13 @@ def _weighted_rmse(r: np.ndarray, w: np.ndarray | None) -> float:
     return float(np.sqrt((w * r**2).sum() / w.sum()))
 
 
+#: Points a candidate line is scored on (least median of squares). The median of
+#: 1,000 residuals ranks candidates as well as that of more, and scoring dominates
+#: the fit: a view with 4,000 sparse points took 17.6 ms with 4,000, 6 ms with 1,000
+#: (a COLMAP view often sees thousands of points; the fit runs for every view).
+_SCORE_POINTS = 1000
+
+
 def robust_fit_scale_shift(
     x: np.ndarray,
     y: np.ndarray,
@@ -139,9 +146,12 @@ def robust_fit_scale_shift(
     xs, ys = x[idx], y[idx]
     ws = None if w is None else w[idx]
     rng = np.random.default_rng(seed)
-    # Score candidates on a bounded subset: medians over millions of pixels per try are wasteful.
+    # Candidates are scored on a bounded random subset; the line is then refit by least
+    # squares on the inliers among all the points, so the subset only ranks candidates.
     score_idx = (
-        rng.choice(n_ok, size=min(n_ok, 4000), replace=False) if n_ok > 4000 else np.arange(n_ok)
+        rng.choice(n_ok, size=_SCORE_POINTS, replace=False)
+        if n_ok > _SCORE_POINTS
+        else np.arange(n_ok)
     )
     sx, sy = xs[score_idx], ys[score_idx]
     sw = None if ws is None else ws[score_idx]

@@ -371,3 +371,23 @@ def test_normals_in_blocks_of_rows_equal_the_whole_map(monkeypatch, block_rows):
     general = normals_from_depth(depth.astype(np.float64), K)
     np.testing.assert_array_equal(np.isnan(n), np.isnan(general))
     np.testing.assert_allclose(n[good], general[good], atol=tol)
+
+
+def test_robust_fit_with_thousands_of_points_scores_a_subset_and_keeps_the_line():
+    """A COLMAP view sees thousands of points: candidates are scored on 1,000 of them
+    (geometry.fitting._SCORE_POINTS), the line is refit on the inliers of all. With
+    45 % gross outliers the generating line comes back, and the outliers are out."""
+    from priorbake.geometry import fitting
+
+    rng = np.random.default_rng(7)
+    n = 6000
+    assert n > fitting._SCORE_POINTS
+    x = rng.uniform(0.2, 1.0, n)
+    y = 0.7 * x + 0.1 + rng.normal(0.0, 0.002, n)
+    bad = np.zeros(n, bool)
+    bad[: int(0.45 * n)] = True
+    y[bad] += rng.choice([-1.0, 1.0], bad.sum()) * rng.uniform(0.05, 0.5, bad.sum())
+    scale, shift, rmse, inliers = robust_fit_scale_shift(x, y)
+    assert scale == pytest.approx(0.7, abs=2e-3) and shift == pytest.approx(0.1, abs=2e-3)
+    assert rmse == pytest.approx(0.002, rel=0.2)
+    assert not (inliers & bad).any() and inliers[~bad].mean() > 0.98
