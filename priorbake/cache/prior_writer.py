@@ -20,7 +20,7 @@ from priorbake.cache.store import (
     ChunkReader,
     ChunkWriter,
     compressors,
-    create_array,
+    create_or_open_array,
     read_flags,
 )
 from priorbake.cache.versions import read_element
@@ -96,7 +96,7 @@ class PriorWriter:
             )
             self.cache.begin_write()
             n = len(self.names)
-            array = create_array(
+            array = create_or_open_array(
                 state,
                 key,
                 shape=(n,),
@@ -141,7 +141,7 @@ class PriorWriter:
         if key not in state:
             self.cache.begin_write()
             n = len(self.names)
-            create_array(
+            create_or_open_array(
                 state,
                 key,
                 shape=(n, *shape),

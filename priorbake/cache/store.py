@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 import warnings
 from pathlib import Path
 from typing import Any, Literal
@@ -15,6 +16,7 @@ import numpy as np
 import zarr
 from numcodecs import Blosc, VLenUTF8, Zstd, blosc
 from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, VLenUTF8Codec, ZstdCodec
+from zarr.errors import ContainsArrayError
 from zarr.storage import LocalStore
 
 from priorbake.cache.remote import Location, zarr_store
@@ -22,13 +24,14 @@ from priorbake.errors import InputError
 
 __all__ = [
     "ChunkReader",
-    "DamagedChunkError",
     "ChunkWriter",
+    "DamagedChunkError",
     "as_float32",
     "compressors",
     "consolidate",
     "copy_cast",
     "create_array",
+    "create_or_open_array",
     "open_group",
     "read_flags",
 ]
@@ -126,6 +129,28 @@ def create_array(group: Any, name: str, **kwargs) -> Any:
     if kwargs.get("compressors") is None:
         kwargs["compressors"] = [ZstdCodec(level=3), Crc32cCodec()]
     return group.create_array(name, config={"write_empty_chunks": True}, **kwargs)
+
+
+def create_or_open_array(group: Any, name: str, **kwargs) -> Any:
+    """:func:`create_array`, or the array another writer created meanwhile.
+
+    The units of a distributed bake write one store at once, and the first of
+    them to write a new state array creates it: one that finds it created
+    between its check and its own creation opens it (re-read until its
+    metadata parses: the other writer may still be writing it).
+    """
+    try:
+        return create_array(group, name, **kwargs)
+    except ContainsArrayError:
+        pass
+    for attempt in range(50):
+        try:
+            return group[name].with_config({"write_empty_chunks": True})
+        except (KeyError, ValueError):
+            if attempt == 49:
+                raise
+            time.sleep(0.02)
+    raise AssertionError("unreachable")
 
 
 def open_group(

@@ -102,7 +102,8 @@ def _weighted_rmse(r: np.ndarray, w: np.ndarray | None) -> float:
 #: Points a candidate line is scored on (least median of squares). The median of
 #: 1,000 residuals ranks candidates as well as that of more, and scoring dominates
 #: the fit: a view with 4,000 sparse points took 17.6 ms with 4,000, 6 ms with 1,000
-#: (a COLMAP view often sees thousands of points; the fit runs for every view).
+#: (a COLMAP view often sees thousands of points; the fit runs for every view), and
+#: a pass's scale over 50,000 points took 284 ms with all of them, 13.5 ms with 1,000.
 _SCORE_POINTS = 1000
 
 
@@ -238,9 +239,18 @@ def robust_fit_scale(
     p = None if ws is None else ws / ws.sum()
     picks = rng.choice(n_ok, size=min(max(int(iterations), 1), n_ok), replace=False, p=p)
     candidates = ys[picks] / xs[picks]
+    # Scored on a bounded random subset, as in robust_fit_scale_shift (a pass of many
+    # views holds all their points).
+    score_idx = (
+        rng.choice(n_ok, size=_SCORE_POINTS, replace=False)
+        if n_ok > _SCORE_POINTS
+        else np.arange(n_ok)
+    )
+    sx, sy = xs[score_idx], ys[score_idx]
+    sw = None if ws is None else ws[score_idx]
     scores = np.concatenate(
         [
-            _weighted_median(np.abs(ys[None, :] - c[:, None] * xs[None, :]), ws)
+            _weighted_median(np.abs(sy[None, :] - c[:, None] * sx[None, :]), sw)
             for c in np.array_split(candidates, max(1, len(candidates) // 64))
         ]
     )

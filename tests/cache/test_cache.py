@@ -420,3 +420,27 @@ def test_done_flags_read_from_chunk_files_match_zarr(tmp_path, scene):
             == [False, False, True]
         )
         assert pw.done.tolist() == [False, False, True]
+
+
+def test_a_state_array_created_by_another_writer_meanwhile_is_opened(tmp_path):
+    """Two units of a distributed bake write one store; both can find a new state
+    array absent and create it. The second creation opens the first one's array
+    (zarr alone raises ContainsArrayError: a Ray test met it), and writes land."""
+    from zarr.errors import ContainsArrayError
+
+    from priorbake.cache.store import ChunkReader, ChunkWriter, create_array, create_or_open_array
+
+    group = zarr.open_group(str(tmp_path / "g"), mode="w", zarr_format=3)
+    spec = dict(shape=(3,), chunks=(1,), dtype=str, fill_value="")
+    first = create_or_open_array(group, "unaligned_reason", **spec)
+    with pytest.raises(ContainsArrayError):
+        create_array(group, "unaligned_reason", **spec)
+    second = create_or_open_array(group, "unaligned_reason", **spec)
+    assert second.metadata == first.metadata
+    ChunkWriter(first).write(0, "no sparse points")
+    ChunkWriter(second).write(2, "fit rejected")
+    assert list(ChunkReader(group["unaligned_reason"]).read(i) for i in range(3)) == [
+        "no sparse points",
+        "",
+        "fit rejected",
+    ]

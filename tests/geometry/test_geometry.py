@@ -391,3 +391,11 @@ def test_robust_fit_with_thousands_of_points_scores_a_subset_and_keeps_the_line(
     assert scale == pytest.approx(0.7, abs=2e-3) and shift == pytest.approx(0.1, abs=2e-3)
     assert rmse == pytest.approx(0.002, rel=0.2)
     assert not (inliers & bad).any() and inliers[~bad].mean() > 0.98
+    # the scale-only fit (a pass's scale) scores the same way
+    from priorbake.geometry.fitting import robust_fit_scale
+
+    y0 = 0.7 * x + rng.normal(0.0, 0.002, n)
+    y0[bad] += rng.choice([-1.0, 1.0], bad.sum()) * rng.uniform(0.05, 0.5, bad.sum())
+    scale, rmse, inliers = robust_fit_scale(x, y0)
+    assert scale == pytest.approx(0.7, abs=2e-3) and rmse == pytest.approx(0.002, rel=0.2)
+    assert not (inliers & bad).any() and inliers[~bad].mean() > 0.98
