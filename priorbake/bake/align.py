@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from priorbake.errors import InputError
+from priorbake.geometry.affine_depth import apply_scale_shift, fitted_depth, positive_depth
 from priorbake.geometry.cameras import camera_centers
 from priorbake.geometry.confidence import normalize_confidence
 from priorbake.geometry.fitting import robust_fit_scale, robust_fit_scale_shift, umeyama_sim3
@@ -268,68 +269,6 @@ def _select(
     return xy[some], z[some], c[some], True
 
 
-def apply_scale_shift(
-    depth_model: np.ndarray, scale: float, shift: float, depth_kind: str
-) -> np.ndarray:
-    """Depth from a model map and its fitted affine map.
-
-    Disparity is fitted in inverse depth (``1/z = scale * d + shift``), so it is
-    inverted, NaN where the fit is not positive; depth is ``scale * d + shift``.
-
-    Args:
-        depth_model: (H, W) float. depth_kind: ``disparity`` or a depth kind.
-    Returns:
-        (H, W) float32 for a float32 map (computed in float32: a bake's maps are
-        float32 and every step in float64 doubled the memory traffic), else float64.
-    """
-    depth_model = np.asarray(depth_model)
-    dtype = np.float32 if depth_model.dtype == np.float32 else np.float64
-    fitted = np.multiply(depth_model, dtype(scale), dtype=dtype)
-    fitted += dtype(shift)
-    if depth_kind != "disparity":
-        return fitted
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inverse = np.divide(dtype(1.0), fitted)
-    # where the fit is not positive (0 gives inf, a negative value a negative depth)
-    inverse[~(fitted > 0)] = np.nan
-    return inverse
-
-
-def _positive(depth: np.ndarray) -> np.ndarray:
-    """float32 depth, NaN where not positive or too large for float32 (a disparity near 0)."""
-    depth = np.asarray(depth)
-    with np.errstate(invalid="ignore", over="ignore"):
-        if depth.dtype != np.float32:
-            depth = np.where(depth < np.finfo(np.float32).max, depth, np.inf).astype(np.float32)
-        ok = depth > 0
-        ok &= depth < np.inf
-        return np.where(ok, depth, np.float32(np.nan))
-
-
-def _scene_depth(
-    depth_model: np.ndarray, scale: float, shift: float, depth_kind: str
-) -> np.ndarray:
-    """``_positive(apply_scale_shift(...))`` of a float32 map in one buffer.
-
-    The same numbers: a disparity whose fit is not positive inverts to a
-    negative value, -inf, +inf (0) or 0 (inf), and all of them fail
-    ``0 < depth < inf`` as they fail the fit's ``> 0`` test. Five passes over
-    the map instead of eleven (a bake does this for every view).
-    """
-    if depth_model.dtype != np.float32:
-        return _positive(apply_scale_shift(depth_model, scale, shift, depth_kind))
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        depth = np.multiply(depth_model, np.float32(scale))
-        depth += np.float32(shift)
-        if depth_kind == "disparity":
-            np.divide(np.float32(1.0), depth, out=depth)
-        bad = depth < np.inf
-        np.logical_not(bad, out=bad)
-        bad |= ~(depth > 0)
-    depth[bad] = np.nan
-    return depth
-
-
 def align_to_sparse(
     depth_model: np.ndarray, depth_kind: str, view: View, confidence: np.ndarray | None
 ) -> tuple[np.ndarray, Alignment]:
@@ -369,7 +308,7 @@ def align_to_sparse(
     except InputError as exc:
         raise FitRejected(str(exc)) from None
     accept_fit(scale, rmse_fit, target, inliers, weights, space)
-    depth = _scene_depth(depth_model, scale, shift, depth_kind)
+    depth = fitted_depth(depth_model, scale, shift, depth_kind)
     at_points = sample_bilinear(depth, xy[inliers])
     ok = np.isfinite(at_points)
     rmse = (
@@ -550,10 +489,10 @@ def align_view(
             return None
         if offered.scale is not None:
             a = offered.scale
-            return _positive(np.float32(a.scale) * depth_model.astype(np.float32)), a
+            return positive_depth(np.float32(a.scale) * depth_model.astype(np.float32)), a
         if offered.similarity is not None:
             s = offered.similarity
-            return _positive(np.float32(s.scale) * depth_model.astype(np.float32)), Alignment(
+            return positive_depth(np.float32(s.scale) * depth_model.astype(np.float32)), Alignment(
                 "sim3", s.scale, 0.0, s.rmse
             )
         return None

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-from priorbake.bake.align import apply_scale_shift
 from priorbake.errors import InputError
 from priorbake.evaluate.ground_truth import ground_truth_paths, read_ground_truth
 
@@ -32,6 +31,7 @@ from priorbake.evaluate.metrics import (
     normal_angular_error,
     sparsification,
 )
+from priorbake.geometry.affine_depth import apply_scale_shift
 from priorbake.geometry.fitting import fit_scale_shift
 from priorbake.models.base import DepthKind
 

@@ -253,18 +253,18 @@ def test_scene_depth_is_positive_finite_or_nan_by_hand():
     """A fitted disparity inverts to depth; a fit that is not positive (0, negative,
     NaN), a disparity so small that its inverse overflows float32, and an infinite
     disparity (depth 0) are NaN. Depth kinds are the affine map, kept where in (0, inf)."""
-    from priorbake.bake.align import _positive, _scene_depth, apply_scale_shift
+    from priorbake.geometry.affine_depth import apply_scale_shift, fitted_depth, positive_depth
 
     d = np.array([[2.0, 0.0, -1.0, np.nan, np.inf, 1e-39, 6.0]], np.float32)
     nan = np.nan
     # 1 / (0.5 d): 1, 1/0, 1/-0.5, NaN, 1/inf = 0, 1/(5e-40) = inf, 1/3
     np.testing.assert_array_equal(
-        _scene_depth(d, 0.5, 0.0, "disparity"),
+        fitted_depth(d, 0.5, 0.0, "disparity"),
         np.array([[1.0, nan, nan, nan, nan, nan, np.float32(1) / np.float32(3)]], np.float32),
     )
     # 2 d - 1: 3, -1, -3, NaN, inf, -1, 11
     np.testing.assert_array_equal(
-        _scene_depth(d, 2.0, -1.0, "relative"),
+        fitted_depth(d, 2.0, -1.0, "relative"),
         np.array([[3.0, nan, nan, nan, nan, nan, 11.0]], np.float32),
     )
     rng = np.random.default_rng(3)
@@ -272,7 +272,7 @@ def test_scene_depth_is_positive_finite_or_nan_by_hand():
     noisy.flat[:6] = [0.0, -0.0, np.inf, -np.inf, np.nan, 1e-45]
     for kind in ("disparity", "relative", "metric"):
         for scale, shift in ((0.7, 0.2), (-0.3, 0.1), (1e30, 0.0)):
-            got = _scene_depth(noisy, scale, shift, kind)
+            got = fitted_depth(noisy, scale, shift, kind)
             assert got.dtype == np.float32
-            want = _positive(apply_scale_shift(noisy, scale, shift, kind))
+            want = positive_depth(apply_scale_shift(noisy, scale, shift, kind))
             np.testing.assert_array_equal(got, want)
