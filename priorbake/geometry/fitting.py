@@ -107,6 +107,17 @@ def _weighted_rmse(r: np.ndarray, w: np.ndarray | None) -> float:
 _SCORE_POINTS = 1000
 
 
+def _score_subset(rng, xs, ys, ws):
+    """The points candidates are scored on: all, or :data:`_SCORE_POINTS` drawn at
+    random. The result is refit by least squares on the inliers among all the
+    points, so the subset only ranks candidates."""
+    n = len(xs)
+    if n <= _SCORE_POINTS:
+        return xs, ys, ws
+    idx = rng.choice(n, size=_SCORE_POINTS, replace=False)
+    return xs[idx], ys[idx], None if ws is None else ws[idx]
+
+
 def robust_fit_scale_shift(
     x: np.ndarray,
     y: np.ndarray,
@@ -147,15 +158,7 @@ def robust_fit_scale_shift(
     xs, ys = x[idx], y[idx]
     ws = None if w is None else w[idx]
     rng = np.random.default_rng(seed)
-    # Candidates are scored on a bounded random subset; the line is then refit by least
-    # squares on the inliers among all the points, so the subset only ranks candidates.
-    score_idx = (
-        rng.choice(n_ok, size=_SCORE_POINTS, replace=False)
-        if n_ok > _SCORE_POINTS
-        else np.arange(n_ok)
-    )
-    sx, sy = xs[score_idx], ys[score_idx]
-    sw = None if ws is None else ws[score_idx]
+    sx, sy, sw = _score_subset(rng, xs, ys, ws)
     best, best_score = None, np.inf
     p = None if ws is None else ws / ws.sum()
     size = (max(int(iterations), 1), 2)
@@ -239,15 +242,7 @@ def robust_fit_scale(
     p = None if ws is None else ws / ws.sum()
     picks = rng.choice(n_ok, size=min(max(int(iterations), 1), n_ok), replace=False, p=p)
     candidates = ys[picks] / xs[picks]
-    # Scored on a bounded random subset, as in robust_fit_scale_shift (a pass of many
-    # views holds all their points).
-    score_idx = (
-        rng.choice(n_ok, size=_SCORE_POINTS, replace=False)
-        if n_ok > _SCORE_POINTS
-        else np.arange(n_ok)
-    )
-    sx, sy = xs[score_idx], ys[score_idx]
-    sw = None if ws is None else ws[score_idx]
+    sx, sy, sw = _score_subset(rng, xs, ys, ws)
     scores = np.concatenate(
         [
             _weighted_median(np.abs(sy[None, :] - c[:, None] * sx[None, :]), sw)
