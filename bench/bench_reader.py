@@ -42,7 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
 import priorbake  # noqa: E402
-import priorbake.cache.writer as writer_module  # noqa: E402
+import priorbake.cache.store as store_module  # noqa: E402
 from priorbake.cache.writer import CacheWriter  # noqa: E402
 from priorbake.geometry.normals import normals_from_depth  # noqa: E402
 from priorbake.scene.types import Scene, View  # noqa: E402
@@ -129,9 +129,17 @@ def bench_scene(tmp: Path, n: int) -> Scene:
 
 
 def write_cache(path: Path, scene: Scene, all_maps, compressors=None) -> None:
-    original = writer_module.compressors
+    # The sweep swaps the codec chain in every module that imported it from
+    # the store, wherever the writers live now.
+    original = store_module.compressors
+    patched = [
+        module
+        for name, module in list(sys.modules.items())
+        if name.startswith("priorbake.") and getattr(module, "compressors", None) is original
+    ]
     if compressors is not None:
-        writer_module.compressors = compressors
+        for module in patched:
+            module.compressors = compressors
     try:
         with CacheWriter(path, scene) as cw:
             pw = cw.prior("bench", ATTRS, has_confidence=True)
@@ -142,7 +150,8 @@ def write_cache(path: Path, scene: Scene, all_maps, compressors=None) -> None:
             pw.finish()
             cw.finish()
     finally:
-        writer_module.compressors = original
+        for module in patched:
+            module.compressors = original
 
 
 def write_files(npy: Path, pt: Path | None, all_maps) -> None:
