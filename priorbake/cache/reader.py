@@ -40,14 +40,19 @@ def _empty(shape: tuple, dtype) -> np.ndarray:
     numpy asks the kernel for transparent huge pages for large arrays; where
     first touching a huge page is slow (measured on this project's VMs: a
     scene's maps took 2-7 x longer to fill than in 4 KiB pages, bench_reader.py)
-    that, not the decoding, sets the load time. A map's own mapping is faulted
-    in 4 KiB pages as it is decoded, and freed with the array.
+    that, not the decoding, sets the load time. A map's own mapping is in
+    4 KiB pages, faulted in by the kernel in one call where it can
+    (``MAP_POPULATE``: a view's maps, 38 MB, in 22-25 ms where faulting them
+    page by page as they are decoded took 38-49), and freed with the array.
     """
     dtype = np.dtype(dtype)
     nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     if nbytes < 1 << 21:
         return np.empty(shape, dtype)
-    return np.frombuffer(mmap.mmap(-1, nbytes), dtype).reshape(shape)
+    return np.frombuffer(mmap.mmap(-1, nbytes, flags=_MAP_FLAGS), dtype).reshape(shape)
+
+
+_MAP_FLAGS = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | getattr(mmap, "MAP_POPULATE", 0)
 
 
 def _allocator(device):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mmap
 import os
 import sys
 import threading
@@ -103,6 +104,9 @@ class _Scratch(threading.local):
 
 
 _SCRATCH = _Scratch()
+# Chunk files this large are mapped, not copied (see _DirectChunks.verify).
+_MAP_FILE_AT = 1 << 20
+_MAP_POPULATE = getattr(mmap, "MAP_POPULATE", 0)
 _VLEN_UTF8 = VLenUTF8()
 
 
@@ -250,12 +254,22 @@ class _DirectChunks:
     def verify(self, index: int, *, required: bool) -> memoryview | None:
         """The chunk's bytes without their checksum, checked; None when absent and not required.
 
-        The bytes are this thread's scratch buffer: valid until its next call.
+        The bytes are this thread's scratch buffer, valid until its next call,
+        or for a chunk of a map a read-only map of the file, valid while the
+        view is held. A writer replaces chunk files, never rewrites them, so a
+        map keeps the bytes that were checked.
         """
         try:
             with open(self.path(index), "rb", buffering=0) as f:
-                raw = _SCRATCH.raw_view(os.fstat(f.fileno()).st_size)
-                raw = raw[: f.readinto(raw)]
+                size = os.fstat(f.fileno()).st_size
+                if size >= _MAP_FILE_AT and _MAP_POPULATE:
+                    # Mapped in one call: a copy out of the page cache took
+                    # 3-5 ms for a map's 8 MB chunk, the mapping 1.1-1.6 ms.
+                    flags, prot = mmap.MAP_SHARED | _MAP_POPULATE, mmap.PROT_READ
+                    raw = memoryview(mmap.mmap(f.fileno(), size, flags=flags, prot=prot))
+                else:
+                    raw = _SCRATCH.raw_view(size)
+                    raw = raw[: f.readinto(raw)]
         except FileNotFoundError:
             if required:
                 raise self.damaged(index, "is missing") from None

@@ -66,9 +66,20 @@ def test_every_array_carries_the_crc32c_codec(tmp_path, scene):
         assert group[f"priors/p/{name}"].metadata.codecs[-1].to_dict() == {"name": "crc32c"}
 
 
+@pytest.fixture(params=["copied", "mapped"])
+def chunk_reads(request, monkeypatch):
+    """Both ways a chunk file is read: copied into a scratch buffer, or (from
+    1 MiB on, here from 1 byte) mapped; the small test maps take the first."""
+    if request.param == "mapped":
+        monkeypatch.setattr("priorbake.cache.store._MAP_FILE_AT", 1)
+    return request.param
+
+
 @pytest.mark.parametrize("kind", sorted(DAMAGE))
 @pytest.mark.parametrize("array", ["depth", "normal", "confidence"])
-def test_a_damaged_chunk_is_one_error_naming_the_array_and_the_view(tmp_path, scene, kind, array):
+def test_a_damaged_chunk_is_one_error_naming_the_array_and_the_view(
+    tmp_path, scene, kind, array, chunk_reads
+):
     path = tmp_path / "c.zarr"
     write_all(path, scene)
     damage, what = DAMAGE[kind]
@@ -139,3 +150,36 @@ def test_a_rerun_bakes_damaged_views_again_and_writes_the_cameras_again(tmp_path
     for i in range(4):
         np.testing.assert_array_equal(prior[i].depth, before[i][0])
         np.testing.assert_array_equal(prior[i].normal, before[i][1])
+
+
+def test_map_chunks_above_the_mapping_size_read_back_exactly(tmp_path, monkeypatch):
+    import mmap
+
+    from priorbake.cache import store
+
+    mapped, real_mmap = [], mmap.mmap
+
+    def spy(fileno, length, **kwargs):
+        if fileno != -1:  # a file, not the reader's anonymous memory for a map
+            mapped.append(length)
+        return real_mmap(fileno, length, **kwargs)
+
+    monkeypatch.setattr(store.mmap, "mmap", spy)
+    scene = make_scene(tmp_path / "scene", sizes=((1024, 768), (1000, 700)))
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    assert chunk(path, "depth", 1).stat().st_size >= store._MAP_FILE_AT
+    assert chunk(path, "normal", 1).stat().st_size >= store._MAP_FILE_AT
+    prior = open_cache(path).prior("p")
+    loaded = prior.load(("normal",))
+    for i, view in enumerate(scene.views):
+        expected = maps_for(view, i)
+        np.testing.assert_array_equal(prior[i].depth, expected["depth"])
+        stored = expected["normal"].astype(np.float16).astype(np.float32)
+        np.testing.assert_array_equal(prior[i].normal, stored)
+        np.testing.assert_array_equal(loaded["normal"][i], stored)
+    if store._MAP_POPULATE:  # Linux: the big chunks were mapped, the small ones copied
+        assert len(mapped) == 2 * 3 and min(mapped) >= store._MAP_FILE_AT
+    garble(chunk(path, "normal", 0))
+    with pytest.raises(InputError, match=r"view 0 \(0000.png\) fails its crc32c checksum"):
+        prior[0].normal
