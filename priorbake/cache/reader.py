@@ -210,6 +210,8 @@ class Prior:
         self.complete_views = element.version >= (1, 1)
         self.arrays = set(self.attrs["arrays"])
         self._readers: dict[str, ChunkReader] = {}
+        # map -> the view whose chunk of it was read last (to see reads in order)
+        self._last_read: dict[str, int] = {}
 
     def _chunk_reader(self, name: str) -> ChunkReader:
         reader = self._readers.get(name)
@@ -353,7 +355,13 @@ class Prior:
             if name not in self.arrays:
                 return None
             out = _empty((height, width, 3) if name == "normal" else (height, width), np.float32)
-            self._chunk_reader(name).read_into(i, out, required=self._required(i))
+            reader = self._chunk_reader(name)
+            if self._last_read.get(name) == i - 1:
+                # Views read in order: the next one's chunk comes off the disk
+                # while this one decodes.
+                reader.read_ahead(i + 1)
+            self._last_read[name] = i
+            reader.read_into(i, out, required=self._required(i))
             return out
 
         return PriorView(

@@ -107,6 +107,7 @@ _SCRATCH = _Scratch()
 # Chunk files this large are mapped, not copied (see _DirectChunks.verify).
 _MAP_FILE_AT = 1 << 20
 _MAP_POPULATE = getattr(mmap, "MAP_POPULATE", 0)
+_WILLNEED = getattr(os, "POSIX_FADV_WILLNEED", None) if hasattr(os, "posix_fadvise") else None
 _VLEN_UTF8 = VLenUTF8()
 
 
@@ -317,6 +318,23 @@ class ChunkReader(_DirectChunks):
             blosc.decompress(raw, out)
         except Exception:
             raise self.damaged(index, "does not decompress") from None
+
+    def read_ahead(self, index: int) -> None:
+        """Ask the kernel to start reading view ``index``'s chunk file into the page
+        cache (``POSIX_FADV_WILLNEED``) and return at once; a no-op where that
+        cannot be done (no file, another store, no ``posix_fadvise``)."""
+        if not (self.supported and _WILLNEED) or not 0 <= index < self.array.shape[0]:
+            return
+        try:
+            fd = os.open(self.path(index), os.O_RDONLY)
+        except OSError:
+            return
+        try:
+            os.posix_fadvise(fd, 0, 0, _WILLNEED)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
 
     def read_into(self, index: int, out: np.ndarray, *, required: bool = False) -> None:
         """Decode view ``index``'s chunk into ``out``, cropped to ``out``'s shape.

@@ -83,3 +83,36 @@ def test_damaged_chunk_is_named(cache_path):
         prior.load(("depth",))
     with pytest.raises(ValueError, match="checksum"):
         zarr.open_array(str(path / "priors" / "p" / "depth"), mode="r")[1]
+
+
+def test_views_read_in_order_ask_for_the_next_chunk_ahead(cache_path, monkeypatch):
+    import os
+
+    from priorbake.cache import store
+
+    path, scene = cache_path
+    advised: list[tuple[str, int]] = []
+    real = os.posix_fadvise
+
+    def spy(fd, offset, length, advice):
+        advised.append((os.readlink(f"/proc/self/fd/{fd}"), advice))
+        return real(fd, offset, length, advice)
+
+    monkeypatch.setattr(store.os, "posix_fadvise", spy)
+    prior = open_cache(path).prior("p")
+    depth = path.resolve() / "priors" / "p" / "depth" / "c"
+    for i in range(len(scene.views)):
+        expected = maps_for(scene.views[i], i)["depth"]
+        np.testing.assert_array_equal(prior[i].depth, expected)
+    # view 0 gives no order yet, view 1 asks for view 2, view 2 for a view there is not
+    assert advised == [(str(depth / "2" / "0" / "0"), os.POSIX_FADV_WILLNEED)]
+    advised.clear()
+    for i in (2, 0, 1):  # out of order: 0 after 2 is not the next, 1 after 0 is
+        prior[i].confidence
+    assert advised == [
+        (str(path.resolve() / "priors/p/confidence/c/2/0/0"), os.POSIX_FADV_WILLNEED)
+    ]
+    advised.clear()
+    prior[2].normal
+    prior[0].normal
+    assert advised == []
