@@ -346,16 +346,16 @@ def print_cpu_outside(c: dict, what: str) -> None:
     marginal = [m * 1000 for m in c["marginal"]]
     print(
         f"  a view's CPU in a bake, unprofiled (bake of every view - bake of 4, all threads): "
-        f"{_span(marginal, '{:.1f}')} ms/view = {_span([m / p['mp'] for m in marginal], '{:.1f}')} "
-        f"ms/MP (target <= 40)"
+        f"median {statistics.median(marginal) / p['mp']:.1f} ms/MP (rounds "
+        f"{_span([m / p['mp'] for m in marginal], '{:.1f}')}) (target <= 40)"
     )
     serial = c["serial"]
     totals = [sum(r.values()) * 1000 for r in serial]
     best = min(range(len(serial)), key=lambda k: totals[k])
     print(
         f"  a view's work, step after step in one thread (median over the views; rounds "
-        f"{_span(totals, '{:.1f}')} ms/view = {_span([t / p['mp'] for t in totals], '{:.1f}')} ms/MP, "
-        f"target <= 40); the quietest round: "
+        f"{_span([t / p['mp'] for t in totals], '{:.1f}')} ms/MP, median "
+        f"{statistics.median(totals) / p['mp']:.1f}, target <= 40); the quietest round: "
         + ", ".join(f"{step} {sec * 1000:.1f}" for step, sec in serial[best].items())
     )
     print("  profile (cProfile on each thread's CPU clock; the profiler adds its own cost):")
