@@ -33,8 +33,9 @@ def test_every_benchmark_imports(bench_path, path: Path):
 def test_reader_codec_sweep_writes_the_codec_it_names(bench_path, tmp_path):
     # bench_reader.py's --sweep swapped a module global that moved once, and the
     # sweep failed with an AttributeError before it timed anything.
-    import priorbake.cache.store as store_module
     from zarr.codecs import BloscCodec
+
+    import priorbake.cache.store as store_module
 
     bench_reader = importlib.import_module("bench_reader")
     scene = bench_reader.bench_scene(tmp_path, 2)

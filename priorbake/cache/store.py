@@ -183,6 +183,22 @@ def consolidate(path: Location) -> None:
         zarr.consolidate_metadata(zarr_store(path))
 
 
+def _mapped(fd: int, size: int) -> memoryview | None:
+    """The file's bytes mapped read-only in one call, or None where the kernel or
+    the file system cannot (then the caller copies them).
+
+    A copy out of the page cache took 3-5 ms for a map's 8 MB chunk, the
+    mapping 1.1-1.6 ms.
+    """
+    if not _MAP_POPULATE:
+        return None
+    try:
+        flags, prot = mmap.MAP_SHARED | _MAP_POPULATE, mmap.PROT_READ
+        return memoryview(mmap.mmap(fd, size, flags=flags, prot=prot))
+    except (OSError, ValueError):  # a file system without mmap (some FUSE mounts)
+        return None
+
+
 class DamagedChunkError(InputError):
     """A chunk file that is missing, truncated or fails its checksum."""
 
@@ -263,12 +279,8 @@ class _DirectChunks:
         try:
             with open(self.path(index), "rb", buffering=0) as f:
                 size = os.fstat(f.fileno()).st_size
-                if size >= _MAP_FILE_AT and _MAP_POPULATE:
-                    # Mapped in one call: a copy out of the page cache took
-                    # 3-5 ms for a map's 8 MB chunk, the mapping 1.1-1.6 ms.
-                    flags, prot = mmap.MAP_SHARED | _MAP_POPULATE, mmap.PROT_READ
-                    raw = memoryview(mmap.mmap(f.fileno(), size, flags=flags, prot=prot))
-                else:
+                raw = _mapped(f.fileno(), size) if size >= _MAP_FILE_AT else None
+                if raw is None:
                     raw = _SCRATCH.raw_view(size)
                     raw = raw[: f.readinto(raw)]
         except FileNotFoundError:

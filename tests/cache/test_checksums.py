@@ -182,4 +182,27 @@ def test_map_chunks_above_the_mapping_size_read_back_exactly(tmp_path, monkeypat
         assert len(mapped) == 2 * 3 and min(mapped) >= store._MAP_FILE_AT
     garble(chunk(path, "normal", 0))
     with pytest.raises(InputError, match=r"view 0 \(0000.png\) fails its crc32c checksum"):
-        prior[0].normal
+        _ = prior[0].normal
+
+
+def test_a_file_system_without_mmap_reads_by_copy(tmp_path, monkeypatch):
+    import errno
+    import mmap
+
+    from priorbake.cache import store
+
+    real_mmap = mmap.mmap
+
+    def refuse(fileno, length, **kwargs):
+        if fileno != -1:
+            raise OSError(errno.ENODEV, "Operation not supported by device")
+        return real_mmap(fileno, length, **kwargs)
+
+    scene = make_scene(tmp_path / "scene", sizes=((1024, 768),))
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    assert chunk(path, "depth", 0).stat().st_size >= store._MAP_FILE_AT
+    monkeypatch.setattr(store.mmap, "mmap", refuse)
+    np.testing.assert_array_equal(
+        open_cache(path).prior("p")[0].depth, maps_for(scene.views[0], 0)["depth"]
+    )

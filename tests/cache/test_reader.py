@@ -108,11 +108,11 @@ def test_views_read_in_order_ask_for_the_next_chunk_ahead(cache_path, monkeypatc
     assert advised == [(str(depth / "2" / "0" / "0"), os.POSIX_FADV_WILLNEED)]
     advised.clear()
     for i in (2, 0, 1):  # out of order: 0 after 2 is not the next, 1 after 0 is
-        prior[i].confidence
+        w, h = scene.views[i].size
+        assert prior[i].confidence.shape == (h, w)
     assert advised == [
         (str(path.resolve() / "priors/p/confidence/c/2/0/0"), os.POSIX_FADV_WILLNEED)
     ]
     advised.clear()
-    prior[2].normal
-    prior[0].normal
+    assert [prior[i].normal.shape[2] for i in (2, 0)] == [3, 3]
     assert advised == []
