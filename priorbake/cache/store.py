@@ -272,9 +272,10 @@ class _DirectChunks:
         """The chunk's bytes without their checksum, checked; None when absent and not required.
 
         The bytes are this thread's scratch buffer, valid until its next call,
-        or for a chunk of a map a read-only map of the file, valid while the
-        view is held. A writer replaces chunk files, never rewrites them, so a
-        map keeps the bytes that were checked.
+        or, for a chunk file of :data:`_MAP_FILE_AT` bytes or more, a read-only
+        mapping of the file, valid while the returned memoryview is held. A
+        writer replaces chunk files, never rewrites them, so a mapping keeps
+        the bytes that were checked (docs/cache-format.md says what it risks).
         """
         try:
             with open(self.path(index), "rb", buffering=0) as f:
