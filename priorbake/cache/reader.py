@@ -21,7 +21,7 @@ import numpy as np
 from priorbake.cache import remote
 from priorbake.cache.integrity import camera_problems, damaged_views
 from priorbake.cache.lock import lock_holder
-from priorbake.cache.store import ChunkReader, open_group, read_flags
+from priorbake.cache.store import _MAP_POPULATE, ChunkReader, open_group, read_flags
 from priorbake.cache.versions import NeedsMigration, read_element
 from priorbake.errors import InputError
 
@@ -52,7 +52,7 @@ def _empty(shape: tuple, dtype) -> np.ndarray:
     return np.frombuffer(mmap.mmap(-1, nbytes, flags=_MAP_FLAGS), dtype).reshape(shape)
 
 
-_MAP_FLAGS = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | getattr(mmap, "MAP_POPULATE", 0)
+_MAP_FLAGS = mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | _MAP_POPULATE
 
 
 def _allocator(device):
