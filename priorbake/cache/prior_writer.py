@@ -22,6 +22,7 @@ from priorbake.cache.store import (
     compressors,
     create_or_open_array,
     read_flags,
+    read_scalars,
 )
 from priorbake.cache.versions import read_element
 from priorbake.errors import InputError, ShapeError
@@ -131,9 +132,7 @@ class PriorWriter:
         array = self._state_array(key)
         if array is None:
             return None
-        if array.dtype.kind in "TUO":
-            return np.asarray(array[...], dtype=object)
-        return np.asarray(array[...])
+        return read_scalars(array, self.names)
 
     def rows(self, key: str, shape: tuple[int, ...], dtype: str) -> _Rows:
         """A per-view state array ``state/<key>`` of shape (N, *shape), one chunk per view."""

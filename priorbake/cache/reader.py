@@ -21,7 +21,13 @@ import numpy as np
 from priorbake.cache import remote
 from priorbake.cache.integrity import camera_problems, damaged_views
 from priorbake.cache.lock import lock_holder
-from priorbake.cache.store import _MAP_POPULATE, ChunkReader, open_group, read_flags
+from priorbake.cache.store import (
+    _MAP_POPULATE,
+    ChunkReader,
+    open_group,
+    read_flags,
+    read_scalars,
+)
 from priorbake.cache.versions import NeedsMigration, read_element
 from priorbake.errors import InputError
 
@@ -234,6 +240,14 @@ class Prior:
             out[i] = np.asarray(self._chunk("alignment", int(i)), dtype=np.float64).reshape(3)
         return out
 
+    @property
+    def alignment_method(self) -> np.ndarray | None:
+        """(N,) uint8 code of how each view was aligned (``depth.alignment.acceptance.codes``
+        in the attributes names them), or None for a prior written before it existed."""
+        if "alignment_method" not in self.arrays:
+            return None
+        return read_scalars(self.group["alignment_method"], self.cache.names)
+
     def validate_chunks(self) -> list[str]:
         """Decode every chunk of the views marked done; one problem per damaged chunk.
 
@@ -262,15 +276,7 @@ class Prior:
         ``normal_source``, ...; None when the prior has none."""
         if "state" not in self.group or key not in self.group["state"]:
             return None
-        array = self.group["state"][key]
-        try:
-            values = np.asarray(array[...])
-        except ValueError:  # zarr's crc32c codec: name the view whose chunk fails
-            reader = ChunkReader(array, self.cache.names)
-            for i in range(len(self)):
-                reader.verify(i, required=False)
-            raise
-        return values.astype(object) if values.dtype.kind in "TUO" else values
+        return read_scalars(self.group["state"][key], self.cache.names)
 
     def __len__(self) -> int:
         return len(self.cache)

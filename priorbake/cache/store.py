@@ -35,6 +35,7 @@ __all__ = [
     "create_or_open_array",
     "open_group",
     "read_flags",
+    "read_scalars",
 ]
 
 _SHUFFLE = {"noshuffle": Blosc.NOSHUFFLE, "shuffle": Blosc.SHUFFLE, "bitshuffle": Blosc.BITSHUFFLE}
@@ -382,6 +383,23 @@ class ChunkReader(_DirectChunks):
         copy_cast(chunk[:h, :w], out)
 
 
+def _written(reader: ChunkReader) -> list[int]:
+    """The views whose chunk file exists, of a local array chunked one element per chunk.
+
+    One directory listing instead of a lookup per view; names are matched to
+    the array's own chunk key encoding (``c/<i>`` or ``c.<i>``).
+    """
+    first = reader.path(0)
+    prefix, n = first.name[:-1], reader.array.shape[0]
+    try:
+        entries = os.scandir(first.parent)
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+    with entries:
+        found = (e.name[len(prefix) :] for e in entries if e.name.startswith(prefix))
+        return sorted(int(k) for k in found if k.isdigit() and int(k) < n)
+
+
 def read_flags(array) -> np.ndarray:
     """A (N,) bool array chunked one element per chunk, as ``done`` is.
 
@@ -392,16 +410,34 @@ def read_flags(array) -> np.ndarray:
     if not reader.supported or reader.chunk_shape != ():
         return np.asarray(array[...], dtype=bool)
     flags = np.zeros(array.shape[0], dtype=bool)
-    folder = reader.path(0).parent
-    if not folder.is_dir():
-        return flags
-    for entry in os.scandir(folder):
-        if entry.name.isdigit() and int(entry.name) < len(flags):
-            try:
-                flags[int(entry.name)] = bool(reader.read(int(entry.name)))
-            except DamagedChunkError:
-                pass  # a damaged flag is no record of completion: the view is baked again
+    for i in _written(reader):
+        try:
+            flags[i] = bool(reader.read(i))
+        except DamagedChunkError:
+            pass  # a damaged flag is no record of completion: the view is baked again
     return flags
+
+
+def read_scalars(array, names: list[str] | None = None) -> np.ndarray:
+    """The (N,) values of an array chunked one element per chunk (``state/<key>``).
+
+    As zarr reads them (strings as an object array), but only the chunk files
+    that exist are opened, straight from the files: through zarr, each of the
+    N chunks costs an event-loop round trip (0.5 ms, which made the end of a
+    bake of 10,000 views take seconds per state array).
+
+    Raises:
+        DamagedChunkError: a chunk that fails its checksum or does not decode,
+            naming the view (``names``).
+    """
+    reader = ChunkReader(array, names)
+    if not reader.supported or reader.chunk_shape != ():
+        values = np.asarray(array[...])
+        return values.astype(object) if values.dtype.kind in "TUO" else values
+    values = np.full(array.shape[0], reader.fill, dtype=reader.dtype)
+    for i in _written(reader):
+        values[i] = reader.read(i, required=True)[()]
+    return values
 
 
 class ChunkWriter(_DirectChunks):

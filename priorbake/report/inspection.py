@@ -89,9 +89,7 @@ def _prior_report(prior: Prior) -> dict:
                 out.append(data.ravel()[:: max(1, data.size // 20000)])
     alignment = prior.alignment
     rmse = alignment[:, 2]
-    codes = None
-    if "alignment_method" in prior.arrays:
-        codes = np.asarray(prior.group["alignment_method"][...])
+    codes = prior.alignment_method
     table = attrs["depth"].get("alignment", {}).get("acceptance", {}).get("codes", {})
     reasons = attrs["depth"].get("alignment", {}).get("unaligned", {})
     per_view = [

@@ -422,6 +422,72 @@ def test_done_flags_read_from_chunk_files_match_zarr(tmp_path, scene):
         assert pw.done.tolist() == [False, False, True]
 
 
+@pytest.mark.parametrize("separator", ["/", "."])
+@pytest.mark.parametrize(
+    ("dtype", "fill", "values"),
+    [
+        (str, "", ["sparse", "none", "per-pass"]),
+        ("uint8", 0, [3, 1, 7]),
+        ("float64", np.nan, [0.5, -2.0, 1e300]),
+    ],
+)
+def test_state_arrays_read_from_chunk_files_match_zarr(tmp_path, separator, dtype, fill, values):
+    """read_scalars lists the chunk files once and reads those that exist; what it
+    returns is what zarr's own read returns, missing chunks as the fill value,
+    whichever chunk key separator the array was made with."""
+    from priorbake.cache.store import ChunkWriter, compressors, create_array, read_scalars
+
+    group = zarr.open_group(str(tmp_path / "s.zarr"), mode="w", zarr_format=3)
+    array = create_array(  # as PriorWriter makes them: Blosc for numbers, zstd for strings
+        group, "state", shape=(7,), chunks=(1,), dtype=dtype, fill_value=fill,
+        compressors=None if dtype is str else compressors(dtype),
+        chunk_key_encoding={"name": "default", "separator": separator},
+    )  # fmt: skip
+    writer = ChunkWriter(array)
+    assert writer.supported
+    for i, value in zip((0, 3, 6), values, strict=True):
+        writer.write(i, value)
+    (tmp_path / "s.zarr" / "state" / ("c" if separator == "/" else "") / ".1.99.tmp").write_bytes(
+        b""
+    )
+    expected = np.asarray(array[...])
+    got = read_scalars(array)
+    assert got.dtype == (object if dtype is str else np.dtype(dtype))
+    assert got.shape == (7,)
+    if dtype is str:
+        assert (
+            got.tolist() == expected.tolist() == [values[0], "", "", values[1], "", "", values[2]]
+        )
+    else:
+        np.testing.assert_array_equal(got, expected)
+        np.testing.assert_array_equal(got[[0, 3, 6]], np.asarray(values, dtype))
+
+
+def test_a_damaged_state_chunk_is_an_error_naming_the_view(tmp_path):
+    from priorbake.cache.store import ChunkReader, ChunkWriter, create_array, read_scalars
+
+    group = zarr.open_group(str(tmp_path / "s.zarr"), mode="w", zarr_format=3)
+    array = create_array(group, "method", shape=(3,), chunks=(1,), dtype=str, fill_value="")
+    ChunkWriter(array).write(1, "sparse")
+    chunk = ChunkReader(array).path(1)
+    chunk.write_bytes(chunk.read_bytes()[:-1] + bytes([chunk.read_bytes()[-1] ^ 1]))
+    with pytest.raises(InputError) as info:
+        read_scalars(array, ["a.png", "b.png", "c.png"])
+    assert str(info.value) == (
+        f"{tmp_path / 's.zarr' / 'method'}: the chunk of view 1 (b.png) fails its crc32c "
+        "checksum (corrupt or truncated); rerun `priorbake run` on the scene to re-bake the view"
+    )
+
+
+def test_state_arrays_of_another_chunking_are_read_through_zarr(tmp_path):
+    from priorbake.cache.store import create_array, read_scalars
+
+    group = zarr.open_group(str(tmp_path / "s.zarr"), mode="w", zarr_format=3)
+    array = create_array(group, "method", shape=(4,), chunks=(2,), dtype=str, fill_value="")
+    array[1:3] = ["x", "y"]
+    assert read_scalars(array).tolist() == ["", "x", "y", ""]
+
+
 def test_a_state_array_created_by_another_writer_meanwhile_is_opened(tmp_path):
     """Two units of a distributed bake write one store; both can find a new state
     array absent and create it. The second creation opens the first one's array
