@@ -263,12 +263,13 @@ class PriorWriter:
             self.mark_failed(i, problems[0], "damaged")
         return [self.names[i] for i in sorted(damaged)]
 
-    def failed(self) -> dict[str, str]:
-        """``{view name: reason}`` of the views not done that have a failure recorded."""
+    def failed(self, done: np.ndarray | None = None) -> dict[str, str]:
+        """``{view name: reason}`` of the views not done that have a failure recorded
+        (``done``: the (N,) flags, when already read)."""
         reasons = self.read_state("failure")
         if reasons is None:
             return {}
-        done = self.done
+        done = self.done if done is None else done
         return {self.names[i]: str(r) for i, r in enumerate(reasons) if r and not done[i]}
 
     def update_attrs(self, update: dict) -> None:
@@ -279,8 +280,9 @@ class PriorWriter:
     def finish(self, *, commit: bool = True) -> str:
         """Derive ``status`` and ``failed`` from the arrays and commit a staged group
         (unless not ``commit``: a run that stopped). Returns the status."""
-        status = "complete" if bool(self.done.all()) else "partial"
-        self.update_attrs({"status": status, "failed": self.failed()})
+        done = self.done
+        status = "complete" if bool(done.all()) else "partial"
+        self.update_attrs({"status": status, "failed": self.failed(done)})
         if commit and self.staged is not None:
             # Only a CacheWriter stages a group: units of a shared store write in place.
             from priorbake.cache.writer import CacheWriter  # it imports this module

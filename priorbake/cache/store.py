@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -289,6 +290,10 @@ class _DirectChunks:
             if required:
                 raise self.damaged(index, "is missing") from None
             return None
+        return self._checked(index, raw)
+
+    def _checked(self, index: int, raw: memoryview) -> memoryview:
+        """A chunk file's bytes without their checksum, once the checksum matches."""
         if not self.crc:
             return raw
         if len(raw) < 4 or google_crc32c.value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
@@ -309,6 +314,10 @@ class ChunkReader(_DirectChunks):
         raw = self.verify(index, required=required)
         if raw is None:
             return np.full(self.chunk_shape, self.fill, dtype=self.dtype)
+        return self._decoded(index, raw)
+
+    def _decoded(self, index: int, raw: memoryview) -> np.ndarray:
+        """A checked chunk's values (its trailing shape, the stored dtype)."""
         if self.strings:
             try:
                 items = _VLEN_UTF8.decode(self.codec.decode(raw))
@@ -383,21 +392,39 @@ class ChunkReader(_DirectChunks):
         copy_cast(chunk[:h, :w], out)
 
 
-def _written(reader: ChunkReader) -> list[int]:
-    """The views whose chunk file exists, of a local array chunked one element per chunk.
+def _written(reader: ChunkReader) -> Iterator[tuple[int, memoryview]]:
+    """(view, chunk file bytes, unchecked) of every chunk file that exists, of a local
+    array chunked one element per chunk.
 
-    One directory listing instead of a lookup per view; names are matched to
-    the array's own chunk key encoding (``c/<i>`` or ``c.<i>``).
+    One directory listing, and each file opened relative to its directory,
+    instead of a lookup from the root per view (the per-view state is tiny, so
+    path handling was most of its cost); names are matched to the array's own
+    chunk key encoding (``c/<i>`` or ``c.<i>``).
     """
     first = reader.path(0)
     prefix, n = first.name[:-1], reader.array.shape[0]
     try:
-        entries = os.scandir(first.parent)
+        folder = os.open(first.parent, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     except (FileNotFoundError, NotADirectoryError):
-        return []
-    with entries:
-        found = (e.name[len(prefix) :] for e in entries if e.name.startswith(prefix))
-        return sorted(int(k) for k in found if k.isdigit() and int(k) < n)
+        return
+    try:
+        with os.scandir(folder) as entries:
+            found = [e.name for e in entries if e.name.startswith(prefix)]
+        indices = {int(k[len(prefix) :]): k for k in found if k[len(prefix) :].isdigit()}
+        for i in sorted(k for k in indices if k < n):
+            try:
+                fd = os.open(indices[i], os.O_RDONLY, dir_fd=folder)
+            except FileNotFoundError:  # deleted since the listing: as if never written
+                continue
+            try:
+                parts = [os.read(fd, 1 << 16)]
+                while len(parts[-1]) == 1 << 16:
+                    parts.append(os.read(fd, 1 << 16))
+            finally:
+                os.close(fd)
+            yield i, memoryview(b"".join(parts))
+    finally:
+        os.close(folder)
 
 
 def read_flags(array) -> np.ndarray:
@@ -410,9 +437,9 @@ def read_flags(array) -> np.ndarray:
     if not reader.supported or reader.chunk_shape != ():
         return np.asarray(array[...], dtype=bool)
     flags = np.zeros(array.shape[0], dtype=bool)
-    for i in _written(reader):
+    for i, raw in _written(reader):
         try:
-            flags[i] = bool(reader.read(i))
+            flags[i] = bool(reader._decoded(i, reader._checked(i, raw)))
         except DamagedChunkError:
             pass  # a damaged flag is no record of completion: the view is baked again
     return flags
@@ -435,8 +462,8 @@ def read_scalars(array, names: list[str] | None = None) -> np.ndarray:
         values = np.asarray(array[...])
         return values.astype(object) if values.dtype.kind in "TUO" else values
     values = np.full(array.shape[0], reader.fill, dtype=reader.dtype)
-    for i in _written(reader):
-        values[i] = reader.read(i, required=True)[()]
+    for i, raw in _written(reader):
+        values[i] = reader._decoded(i, reader._checked(i, raw))[()]
     return values
 
 

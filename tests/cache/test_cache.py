@@ -463,6 +463,20 @@ def test_state_arrays_read_from_chunk_files_match_zarr(tmp_path, separator, dtyp
         np.testing.assert_array_equal(got[[0, 3, 6]], np.asarray(values, dtype))
 
 
+def test_a_damaged_done_flag_is_not_done_and_the_flags_after_it_are_read(tmp_path, scene):
+    from priorbake.cache.store import ChunkReader, read_flags
+
+    path = tmp_path / "c.zarr"
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", ATTRS, has_confidence=True)
+        for i in range(3):
+            pw.write_view(i, **maps_for(scene.views[i], i))
+        done = zarr.open_group(str(path), mode="r")["priors/p/done"]
+        chunk = ChunkReader(done).path(1)
+        chunk.write_bytes(chunk.read_bytes()[:-1] + bytes([chunk.read_bytes()[-1] ^ 1]))
+        assert read_flags(done).tolist() == [True, False, True]
+
+
 def test_a_damaged_state_chunk_is_an_error_naming_the_view(tmp_path):
     from priorbake.cache.store import ChunkReader, ChunkWriter, create_array, read_scalars
 
