@@ -116,3 +116,27 @@ def test_views_read_in_order_ask_for_the_next_chunk_ahead(cache_path, monkeypatc
     advised.clear()
     assert [prior[i].normal.shape[2] for i in (2, 0)] == [3, 3]
     assert advised == []
+
+
+def test_alignment_method_and_state_read_what_zarr_reads(tmp_path):
+    """Prior.alignment_method and Prior.state read the per-view chunk files
+    themselves; a plain zarr client reads the same values."""
+    from priorbake.cache import CacheWriter
+    from tests.cache.test_cache import ATTRS
+
+    scene = make_scene(tmp_path / "scene")
+    path = tmp_path / "c.zarr"
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", ATTRS, has_confidence=True)
+        for i, view in enumerate(scene.views[:2]):
+            pw.write_view(i, **maps_for(view, i), alignment_method=3 - i, state={"method": f"m{i}"})
+        pw.finish()
+        cw.finish()
+    prior = open_cache(path).prior("p")
+    group = zarr.open_group(str(path), mode="r")["priors/p"]
+    # The third view was never written: the fill values, as zarr reads them.
+    assert prior.alignment_method.tolist() == np.asarray(group["alignment_method"][...]).tolist()
+    assert prior.alignment_method.tolist() == [3, 2, 0]
+    assert prior.state("method").tolist() == ["m0", "m1", ""]
+    assert prior.state("method").tolist() == np.asarray(group["state/method"][...]).tolist()
+    assert prior.state("no-such-key") is None
