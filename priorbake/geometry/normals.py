@@ -6,6 +6,7 @@ P points, ``...`` any batch axes.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from priorbake.checks import as_K, check_dtype, check_shape
@@ -42,8 +43,9 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
     Every pixel is back-projected with K; the normal is the normalised cross
     product of the central differences p[i, j+1] - p[i, j-1] and
-    p[i+1, j] - p[i-1, j], oriented to face the camera. Border pixels and
-    pixels with a NaN neighbour (or a degenerate cross product) are NaN.
+    p[i+1, j] - p[i-1, j], oriented to face the camera. Border pixels, pixels
+    with a NaN neighbour, pixels of depth 0 (the camera centre faces no way)
+    and pixels with a degenerate cross product are NaN.
 
     Args:
         depth: (H, W) float z-depth, NaN where invalid.
@@ -91,15 +93,16 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         # The point itself is the viewing ray (camera centre at the origin).
         facing = nx * X[1:-1, 1:-1] + ny * Y[1:-1, 1:-1] + nz * Z[1:-1, 1:-1]
         sign = np.where(facing > 0, -inv, inv)
-        sign = np.where(np.isfinite(Z[1:-1, 1:-1]), sign, np.nan)
+        centre = Z[1:-1, 1:-1]
+        sign = np.where(np.isfinite(centre) & (centre != 0), sign, np.nan)
         out[1:-1, 1:-1, 0] = nx * sign
         out[1:-1, 1:-1, 1] = ny * sign
         out[1:-1, 1:-1, 2] = nz * sign
     return out
 
 
-#: Pixels per block of the separable kernel. Its seven float32 scratch blocks
-#: (3.5 MB) stay in the cache instead of streaming 4 MB temporaries through
+#: Pixels per block of the separable kernel. Its five float32 scratch blocks
+#: (2.5 MB) stay in the cache instead of streaming 4 MB temporaries through
 #: memory for every step (2-3 x faster at 1 MP, measured); numpy hands the GIL
 #: to the bake's other threads once per step and block, and in a bake on 2
 #: cores fewer, larger blocks cost less (a view's CPU, medians of 6: 32k
@@ -113,57 +116,65 @@ def _normals_separable(depth: np.ndarray, K: np.ndarray, axes, out: np.ndarray) 
     With rays (x_j, y_i, 1), x_j = (j + 0.5 - cx) / fx, the central differences
     of the back-projected points reduce to those of the depth: with
     gx = d[i, j+1] - d[i, j-1], sx = d[i, j+1] + d[i, j-1] (gy, sy along the
-    column), fx * fy times the cross product is
-    (-fx gx sy, -fy gy sx, sx sy - x_j n_x - y_i n_y), and its dot product with
-    the point is d sx sy. Computed in blocks of rows (:data:`_BLOCK_PIXELS`)
-    with scratch buffers reused from block to block.
+    column), the cross product is fx fy sx sy (-u, -v, 1 + x_j u + y_i v) with
+    u = fx gx / sx, v = fy gy / sy, and its dot product with the point is
+    d fx fy sx sy; so the normal facing the camera is sign(d) (u, v, -1 - x_j u
+    - y_i v) / |(u, v, 1 + x_j u + y_i v)|. A pixel whose depth is 0, or
+    whose neighbours sum to 0 (depth changing sign: no z-depth does), is NaN.
+
+    Computed in blocks of whole rows (:data:`_BLOCK_PIXELS`) on the flat map,
+    so that every step runs over contiguous memory (strided rows and strided
+    channel writes cost numpy 2-3 x as much); the neighbours of a border
+    column wrap to the next row, and the border columns are set to NaN after.
     """
     k = K / K[2, 2]
     fx, fy = np.float32(k[0, 0]), np.float32(k[1, 1])
     h, w = depth.shape
-    x = axes[0][1:-1].astype(np.float32)[None, :]
-    y_all = axes[1].astype(np.float32)
-    rows = max(1, min(h - 2, _BLOCK_PIXELS // (w - 2)))
-    scratch = np.empty((7, rows, w - 2), dtype=np.float32)
-    bad_scratch = np.empty((2, rows, w - 2), dtype=bool)
+    flat = np.ascontiguousarray(depth).reshape(-1)
+    rows = max(1, min(h - 2, _BLOCK_PIXELS // w))
+    neg_x = np.tile(-axes[0].astype(np.float32), rows)
+    neg_y = -axes[1].astype(np.float32)
+    scratch = np.empty((5, rows * w), dtype=np.float32)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         for a in range(1, h - 1, rows):
             b = min(a + rows, h - 1)
-            n = b - a
-            nx, ny, nz, sy, facing, length, tmp = (s[:n] for s in scratch)
-            bad, flip = (s[:n] for s in bad_scratch)
-            right, left = depth[a:b, 2:], depth[a:b, :-2]
-            down, up = depth[a + 1 : b + 1, 1:-1], depth[a - 1 : b - 1, 1:-1]
-            np.add(down, up, out=sy)
-            np.subtract(right, left, out=nx)  # gx
-            nx *= sy
-            nx *= -fx
-            np.add(right, left, out=nz)  # sx
-            np.subtract(down, up, out=ny)  # gy
-            ny *= nz
-            ny *= -fy
-            nz *= sy
-            np.multiply(depth[a:b, 1:-1], nz, out=facing)
-            np.multiply(x, nx, out=tmp)
-            nz -= tmp
-            np.multiply(y_all[a:b, None], ny, out=tmp)
-            nz -= tmp
-            np.multiply(nx, nx, out=length)
-            np.multiply(ny, ny, out=tmp)
-            length += tmp
-            np.multiply(nz, nz, out=tmp)
-            length += tmp
-            np.sqrt(length, out=length)
-            # 1 / length facing the camera (n . p < 0), NaN where degenerate or the centre is NaN
-            np.greater(length, 0, out=bad)
-            np.isfinite(facing, out=flip)
-            bad &= flip
-            np.logical_not(bad, out=bad)
-            np.greater(facing, 0, out=flip)
-            inv = np.divide(np.float32(1.0), length, out=length)
-            inv[bad] = np.nan
-            np.negative(inv, out=inv, where=flip)
-            inner = out[a:b, 1:-1]
-            np.multiply(nx, inv, out=inner[..., 0])
-            np.multiply(ny, inv, out=inner[..., 1])
-            np.multiply(nz, inv, out=inner[..., 2])
+            n, p, q = b - a, a * w, b * w
+            u, v, z, length, s = (buf[: n * w] for buf in scratch)
+            right, left = flat[p + 1 : q + 1], flat[p - 1 : q - 1]
+            down, up = flat[p + w : q + w], flat[p - w : q - w]
+            centre = flat[p:q]
+            np.subtract(right, left, out=u)
+            np.add(right, left, out=s)
+            np.divide(u, s, out=u)
+            u *= fx
+            np.subtract(down, up, out=v)
+            np.add(down, up, out=s)
+            np.divide(v, s, out=v)
+            v *= fy
+            np.multiply(neg_x[: n * w], u, out=z)
+            np.multiply(neg_y[a:b, None], v.reshape(n, w), out=s.reshape(n, w))
+            z += s
+            z -= np.float32(1.0)
+            # OpenCV's magnitude is one vectorised pass where numpy takes three.
+            _into(cv2.magnitude(u, v, magnitude=s), s)
+            _into(cv2.magnitude(s, z, magnitude=length), length)
+            # s = sign(d) / |n|: NaN where d is NaN or 0 (0 / 0), and, through
+            # |n| * 0, where |n| is not finite (a neighbour sum of 0).
+            np.abs(centre, out=s)
+            s *= length
+            np.divide(centre, s, out=s)
+            length *= np.float32(0.0)
+            s += length
+            u *= s
+            v *= s
+            z *= s
+            block = out[a:b]
+            _into(cv2.merge([u.reshape(n, w), v.reshape(n, w), z.reshape(n, w)], dst=block), block)
+    out[:, [0, -1]] = np.nan
+
+
+def _into(result: np.ndarray, dst: np.ndarray) -> None:
+    """Make sure an OpenCV result with ``dst=`` is in ``dst`` (OpenCV reallocates
+    a destination it cannot use instead of failing)."""
+    if result is not dst and not np.shares_memory(result, dst):
+        dst[...] = result.reshape(dst.shape)

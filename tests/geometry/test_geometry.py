@@ -373,6 +373,76 @@ def test_normals_in_blocks_of_rows_equal_the_whole_map(monkeypatch, block_rows):
     np.testing.assert_allclose(n[good], general[good], atol=tol)
 
 
+@pytest.mark.parametrize("block_rows", [1, 7, 1000])
+def test_normals_float32_kernel_equals_the_cross_product_on_a_curved_map(monkeypatch, block_rows):
+    """The float32 kernel (flat rows, neighbour sums divided out) against the
+    general path's cross product in float64 on a curved surface: the same NaN
+    pixels (border, NaN, inf and 0-depth pixels and the NaN's neighbours) and
+    the same normals within float32's precision. A sphere's normal is known in
+    closed form, so both are also checked against it."""
+    from priorbake.geometry import normals as normals_module
+
+    # z-depth of a sphere of radius 3 centred 6 in front of the camera: the near side
+    centre, radius = np.array([0.1, -0.05, 6.0]), 3.0
+    rays = pixel_rays(K, SIZE)
+    b = rays @ centre
+    a = (rays * rays).sum(-1)
+    t = (b - np.sqrt(b * b - a * (centre @ centre - radius**2))) / a
+    assert np.isfinite(t).all()  # the sphere fills the 64 x 48 view
+    depth = t.astype(np.float32)
+    depth[10, 10] = np.nan
+    depth[20, 30] = np.inf
+    depth[30, 40] = 0.0
+    monkeypatch.setattr(normals_module, "_BLOCK_PIXELS", block_rows * SIZE[0])
+    n = normals_from_depth(depth, K)
+    general = normals_from_depth(depth.astype(np.float64), K)
+    assert n.dtype == np.float32
+    np.testing.assert_array_equal(np.isnan(n).any(-1), np.isnan(n).all(-1))
+    np.testing.assert_array_equal(np.isnan(n), np.isnan(general))
+    expected_nan = np.zeros((48, 64), bool)
+    expected_nan[[0, -1]] = expected_nan[:, [0, -1]] = True
+    for i, j in [(10, 10), (20, 30)]:  # NaN and inf spoil the pixel and its four neighbours
+        expected_nan[[i, i - 1, i + 1, i, i], [j, j, j, j - 1, j + 1]] = True
+    expected_nan[30, 40] = True  # depth 0: only the pixel itself
+    np.testing.assert_array_equal(np.isnan(n[..., 0]), expected_nan)
+    good = ~expected_nan
+    # the inputs are float32, so both paths see the same numbers; differences of
+    # neighbours lose ~1e-3 of their digits on a 64 x 48 sphere
+    np.testing.assert_allclose(n[good], general[good], atol=2e-5)
+    X = rays * depth.astype(np.float64)[..., None]
+    sphere = (X - centre) / radius
+    # the 0 is a value to the differences: its four neighbours are finite and wrong
+    smooth = good.copy()
+    smooth[[29, 31, 30, 30], [40, 40, 39, 41]] = False
+    angle = np.degrees(np.arccos(np.clip((n[smooth] * sphere[smooth]).sum(-1), -1, 1)))
+    assert angle.max() < 0.2  # central differences on a sphere: a small bias
+
+
+def test_normals_float32_kernel_orients_negative_depth_and_nans_a_sign_change():
+    """No z-depth is negative, but a disparity fit can make one: the float32
+    kernel orients such a map as the cross product does (facing the camera),
+    and a pixel whose neighbours cancel (d[j-1] = -d[j+1]) is NaN in every
+    channel, not half a normal."""
+    normal = np.array([0.3, -0.4, -1.0])
+    normal /= np.linalg.norm(normal)
+    behind = -_plane_depth(normal, -3.0).astype(np.float32)  # the plane mirrored behind the camera
+    n = normals_from_depth(behind, K)
+    general = normals_from_depth(behind.astype(np.float64), K)
+    tol = 100 * np.finfo(np.float32).eps
+    np.testing.assert_allclose(n[1:-1, 1:-1], general[1:-1, 1:-1], atol=tol)
+    points = pixel_rays(K, SIZE) * behind[..., None]
+    assert ((n[1:-1, 1:-1] * points[1:-1, 1:-1]).sum(-1) < 0).all()
+    # at every pixel (7 x 12 = 84 interior values: vectorised steps and their
+    # scalar tails both see one)
+    for i in range(1, 8):
+        for j in range(1, 11):
+            depth = np.full((9, 12), 2.0, dtype=np.float32)
+            depth[i, j - 1], depth[i, j + 1] = 1.5, -1.5
+            n = normals_from_depth(depth, K)
+            assert np.isnan(n[i, j]).all(), (i, j, n[i, j])
+            assert np.isfinite(n[i + 1 if i < 7 else i - 1, j]).all()
+
+
 def test_robust_fit_with_thousands_of_points_scores_a_subset_and_keeps_the_line():
     """A COLMAP view sees thousands of points: candidates are scored on 1,000 of them
     (geometry.fitting._SCORE_POINTS), the line is refit on the inliers of all. With
