@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from priorbake.cache.layout import ARRAY_DTYPES
 from priorbake.errors import InputError
 from priorbake.geometry.affine_depth import apply_scale_shift, fitted_depth, positive_depth
 from priorbake.geometry.cameras import camera_centers
@@ -50,6 +51,10 @@ __all__ = [
     "finish_view",
     "pass_similarity",
 ]
+
+# Normals made from depth come out in the dtype the cache stores: the kernel
+# rounds as it writes, instead of a cast of a float32 map by the store.
+_NORMAL_DTYPE = np.dtype(ARRAY_DTYPES["normal"])
 
 #: Sparse points a fit needs (after the confidence restriction).
 MIN_SPARSE_POINTS = 8
@@ -128,7 +133,8 @@ class Similarity:
 
 @dataclass
 class AlignedView:
-    """What the cache stores for one view (maps (H, W) or (H, W, 3), float32)."""
+    """What the cache stores for one view: maps (H, W) float32, normal (H, W, 3) float32
+    or, made from depth, float16 (the dtype it is stored in)."""
 
     depth: np.ndarray | None
     depth_model: np.ndarray | None
@@ -545,12 +551,12 @@ def finish_view(
     if pred.normal is not None:
         normal = orient_normals(pred.normal.astype(np.float32), view.K)
     elif alignment.aligned and depth is not None:
-        normal = normals_from_depth(depth, view.K)
+        normal = normals_from_depth(depth, view.K, dtype=_NORMAL_DTYPE)
     elif depth_model is not None and depth_kind in ("relative", "metric"):
         # Depth up to scale still has the right normals; disparity does not.
-        normal = normals_from_depth(depth_model, view.K)
+        normal = normals_from_depth(depth_model, view.K, dtype=_NORMAL_DTYPE)
     else:
-        normal = np.full((*reversed(view.size), 3), np.nan, dtype=np.float32)
+        normal = np.full((*reversed(view.size), 3), np.nan, dtype=_NORMAL_DTYPE)
     return AlignedView(
         depth=depth,
         depth_model=depth_model,

@@ -418,6 +418,28 @@ def test_normals_float32_kernel_equals_the_cross_product_on_a_curved_map(monkeyp
     assert angle.max() < 0.2  # central differences on a sphere: a small bias
 
 
+@pytest.mark.parametrize("skew", [0.0, 3.0])  # the float32 kernel, and the general path
+def test_normals_in_float16_are_the_bits_of_a_cast(skew):
+    """float16 out (what the cache stores) rounds in the kernel's last pass: the
+    same bits as casting the float32 result, NaN where it is NaN."""
+    rng = np.random.default_rng(3)
+    depth = (2.0 + rng.random((48, 64))).astype(np.float32)
+    depth[7, 9] = np.nan
+    skewed = K.copy()
+    skewed[0, 1] = skew
+    half = normals_from_depth(depth, skewed, dtype=np.float16)
+    full = normals_from_depth(depth, skewed)
+    assert half.dtype == np.float16 and full.dtype == np.float32
+    np.testing.assert_array_equal(np.isnan(half), np.isnan(full))
+    finite = ~np.isnan(full)
+    np.testing.assert_array_equal(
+        half[finite].view(np.uint16), full[finite].astype(np.float16).view(np.uint16)
+    )
+    with pytest.raises(ShapeError) as err:
+        normals_from_depth(depth, K, dtype=np.float64)
+    assert str(err.value) == "dtype: expected float32 or float16, got float64"
+
+
 def test_normals_float32_kernel_orients_negative_depth_and_nans_a_sign_change():
     """No z-depth is negative, but a disparity fit can make one: the float32
     kernel orients such a map as the cross product does (facing the camera),
