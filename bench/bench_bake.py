@@ -167,10 +167,6 @@ def _inclusive(stats: pstats.Stats, suffix: str, name: str) -> float:
     return total
 
 
-def _builtin(stats: pstats.Stats, needle: str) -> float:
-    return sum(ct for (_, _, func), (_, _, _, ct, _) in stats.stats.items() if needle in func)
-
-
 def profile_bake(scene_dir: Path, weights: Path, cache: Path) -> dict:
     """Bake in this process with every Python thread profiled on its own CPU clock."""
     profiles: list[cProfile.Profile] = []
@@ -202,9 +198,10 @@ def profile_bake(scene_dir: Path, weights: Path, cache: Path) -> dict:
         stats.add(p)
     steps = {k: sum(_inclusive(stats, s, f) for s, f in fs) for k, fs in _STEPS.items()}
     chunk_writes = _inclusive(stats, "cache/store.py", "write")
-    writes = _builtin(stats, "'write' of '_io")
-    steps["  of which Blosc encode + crc32c"] = chunk_writes - writes
-    steps["  of which file writes"] = writes
+    # _replace: the checksum, and the file's open, write, close and rename
+    files = _inclusive(stats, "cache/store.py", "_replace")
+    steps["  of which Blosc encode"] = chunk_writes - files
+    steps["  of which crc32c + files (open, write, rename)"] = files
     # Blocking calls (queue waits, the event loop's poll) are not work; with a
     # CPU clock they should be ~0 but the profiler's own bookkeeping is not.
     profiled = sum(
