@@ -109,8 +109,10 @@ def create_prior_arrays(
             shape, chunks = (n,), (1,)
         else:
             shape, chunks = (n, height, width), (1, height, width)
+        channels = shape[3] if len(shape) == 4 else 1
         create_array(group, array, shape=shape, dtype=dtype, chunks=chunks,
-                     fill_value=fill_value_for(dtype), compressors=compressors(dtype), overwrite=overwrite)  # fmt: skip
+                     fill_value=fill_value_for(dtype), compressors=compressors(dtype, channels=channels),
+                     overwrite=overwrite)  # fmt: skip
     state = group.require_group("state")
     for key in ("failure", "failure_code"):  # present from the start, as in any rerun
         state_dtype, fill = STATE_ARRAYS[key]

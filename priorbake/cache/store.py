@@ -122,15 +122,22 @@ def _write_all(fd: int, data) -> None:
         view = view[os.write(fd, view) :]
 
 
-def compressors(dtype: str) -> list:
+def compressors(dtype: str, *, channels: int = 1) -> list:
     """Blosc-LZ4 with byte shuffle, then zarr's crc32c checksum of the chunk.
 
     Priors are smooth fields with NaN padding, and shuffling the bytes of
     floats is what makes them compress; LZ4 decodes several times faster than
     zstd for a few percent more bytes, and trainers read far more often than
     priorbake writes (bench/bench_reader.py). The checksum makes a corrupt or
-    truncated chunk an error instead of wrong values."""
-    if dtype == "bool":
+    truncated chunk an error instead of wrong values.
+
+    Maps of ``channels`` > 1 (the normals' (H, W, 3) float16) are not
+    shuffled: on model-like normals byte shuffle saved no bytes (0.997 against
+    0.998 of the raw size with a network's noise, 0.184 against 0.174 on a
+    smooth synthetic map) and cost twice the encode and 2-3 x the decode
+    (bench/bench_reader.py --sweep; Blosc records the shuffle in every chunk's
+    header, so any reader decodes either)."""
+    if dtype == "bool" or channels > 1:
         return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle"), Crc32cCodec()]
     return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
 

@@ -524,3 +524,42 @@ def test_a_state_array_created_by_another_writer_meanwhile_is_opened(tmp_path):
         "",
         "fit rejected",
     ]
+
+
+def test_normals_are_stored_unshuffled_and_shuffled_normals_of_older_stores_read_the_same(
+    tmp_path, scene
+):
+    """The normal array is Blosc-LZ4 without shuffle (its float16 triples gain
+    nothing from it, docs/cache-format.md), every other map with byte shuffle;
+    a store written when normals were shuffled reads to the same values,
+    through priorbake's reader and through zarr."""
+    from priorbake.cache.store import ChunkReader, ChunkWriter, compressors
+
+    path = tmp_path / "c.zarr"
+    maps = maps_for(scene.views[1], 1)
+    with CacheWriter(path, scene) as cw:
+        cw.prior("p", ATTRS, has_confidence=True).write_view(1, **maps)
+    group = zarr.open_group(str(path), mode="r")["priors/p"]
+    shuffles = {
+        k: group[k].metadata.codecs[1].shuffle.value for k in ("normal", "depth", "confidence")
+    }
+    assert shuffles == {"normal": "noshuffle", "depth": "shuffle", "confidence": "shuffle"}
+    view = open_cache(path).prior("p")[1]
+    np.testing.assert_array_equal(
+        view.normal, np.asarray(maps["normal"], np.float16).astype(np.float32)
+    )
+    older = zarr.create_array(
+        str(tmp_path / "older"),
+        shape=group["normal"].shape,
+        chunks=group["normal"].chunks,
+        dtype="float16",
+        compressors=compressors("float16"),  # byte shuffle, as normals were written before
+        fill_value=np.nan,
+    )
+    assert older.metadata.codecs[1].shuffle.value == "shuffle"
+    stored = np.asarray(group["normal"][1])
+    ChunkWriter(older).write(1, stored)
+    np.testing.assert_array_equal(
+        ChunkReader(older).read(1).view(np.uint16), stored.view(np.uint16)
+    )
+    np.testing.assert_array_equal(np.asarray(older[1]).view(np.uint16), stored.view(np.uint16))
