@@ -245,23 +245,26 @@ def timed_fresh(fn, *args, cold_files=None) -> float:
     return json.loads(out.stdout.strip().splitlines()[-1])["seconds"]
 
 
-def blosc_chain(cname: str, clevel: int, shuffle: str):
+def blosc_chain(cname: str, clevel: int, shuffle: str, normal_shuffle: str | None = None):
+    """Compressors for every map (``normal_shuffle``: another shuffle for the normals)."""
     from zarr.codecs import BloscCodec, Crc32cCodec
 
-    def compressors(dtype: str) -> list:
+    def compressors(dtype: str, *, channels: int = 1) -> list:
         if dtype == "bool":
             return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle"), Crc32cCodec()]
-        return [BloscCodec(cname=cname, clevel=clevel, shuffle=shuffle), Crc32cCodec()]
+        chosen = normal_shuffle if channels > 1 and normal_shuffle else shuffle
+        return [BloscCodec(cname=cname, clevel=clevel, shuffle=chosen), Crc32cCodec()]
 
     return compressors
 
 
 _CANDIDATES = {
-    "lz4 shuffle": ("lz4", 5, "shuffle"),
-    "lz4 bitshuffle": ("lz4", 5, "bitshuffle"),
-    "zstd-1 shuffle": ("zstd", 1, "shuffle"),
-    "zstd-1 bitshuffle": ("zstd", 1, "bitshuffle"),
-    "blosclz shuffle": ("blosclz", 5, "shuffle"),
+    "lz4 shuffle, normals noshuffle (the default)": ("lz4", 5, "shuffle", "noshuffle"),
+    "lz4 shuffle": ("lz4", 5, "shuffle", None),
+    "lz4 bitshuffle": ("lz4", 5, "bitshuffle", None),
+    "zstd-1 shuffle": ("zstd", 1, "shuffle", None),
+    "zstd-1 bitshuffle": ("zstd", 1, "bitshuffle", None),
+    "blosclz shuffle": ("blosclz", 5, "shuffle", None),
 }
 
 
@@ -271,15 +274,15 @@ def prior_bytes(cache: Path) -> int:
 
 def sweep(tmp: Path, scene: Scene, all_maps, n: int, npy_bytes: int, repeats: int) -> None:
     print("codec sweep (each with crc32c; prior.load(), 4 threads; median of", repeats, "):")
-    for label, (cname, clevel, shuffle) in _CANDIDATES.items():
-        path = tmp / f"sweep-{cname}-{shuffle}.zarr"
-        write_cache(path, scene, all_maps, blosc_chain(cname, clevel, shuffle))
+    for label, (cname, clevel, shuffle, normal_shuffle) in _CANDIDATES.items():
+        path = tmp / f"sweep-{cname}-{shuffle}-{normal_shuffle}.zarr"
+        write_cache(path, scene, all_maps, blosc_chain(cname, clevel, shuffle, normal_shuffle))
         os.sync()
         files = files_under(path)
         cold = [timed(read_load, path, n, 4, cold_files=files) for _ in range(repeats)]
         warm = [timed(read_load, path, n, 4) for _ in range(repeats)]
         print(
-            f"  {label:18s} bytes {prior_bytes(path) / npy_bytes:.3f} x npy | cold "
+            f"  {label:44s} bytes {prior_bytes(path) / npy_bytes:.3f} x npy | cold "
             f"{statistics.median(cold):.2f} s | warm {statistics.median(warm):.2f} s"
         )
     print("decode threads (the default codec; prior.load(); median of", repeats, "):")
@@ -310,7 +313,8 @@ def main() -> None:
         write_cache(cache, scene, all_maps)
         write_files(npy, pt, all_maps)
         os.sync()
-        codecs = priorbake.open_cache(cache).prior("bench").group["depth"].metadata.codecs
+        group = priorbake.open_cache(cache).prior("bench").group
+        codecs = {k: group[k].metadata.codecs for k in ("depth", "confidence", "normal")}
         cache_files, npy_files = files_under(cache), files_under(npy)
         pt_files = files_under(pt) if pt is not None else []
         cache_bytes = prior_bytes(cache)
@@ -335,7 +339,15 @@ def main() -> None:
             f"{n} views {W}x{H} (1 in 7 {SMALL[0]}x{SMALL[1]}): depth + confidence + normals, "
             f"median of {args.repeats}, {os.cpu_count()} cores"
         )
-        print(f"cache codecs: {' + '.join(type(c).__name__ for c in codecs)} ({codecs[1]})")
+        print(
+            "cache codecs: "
+            + "; ".join(
+                f"{k} "
+                + " + ".join(type(c).__name__ for c in chain)
+                + f" ({chain[1].cname.value} {chain[1].clevel} {chain[1].shuffle.value})"
+                for k, chain in codecs.items()
+            )
+        )
         line = (
             f"bytes: cache {cache_bytes / 2**20:.0f} MiB, npy {npy_bytes / 2**20:.0f} MiB "
             f"(ratio {cache_bytes / npy_bytes:.3f})"

@@ -54,6 +54,15 @@ def test_reader_codec_sweep_writes_the_codec_it_names(bench_path, tmp_path):
     prior = priorbake.open_cache(path).prior("bench")
     blosc = [c for c in prior.group["depth"].metadata.codecs if isinstance(c, BloscCodec)][0]
     assert (blosc.cname.value, blosc.shuffle.value) == ("zstd", "bitshuffle")
+    assert prior.group["normal"].metadata.codecs[1].shuffle.value == "bitshuffle"
+    # the default's own candidate: normals without shuffle, the other maps shuffled
+    default = tmp_path / "default.zarr"
+    bench_reader.write_cache(
+        default, scene, maps, bench_reader.blosc_chain("lz4", 5, "shuffle", "noshuffle")
+    )
+    group = priorbake.open_cache(default).prior("bench").group
+    made = {k: group[k].metadata.codecs[1].shuffle.value for k in ("depth", "normal")}
+    assert made == {"depth": "shuffle", "normal": "noshuffle"}
     np.testing.assert_array_equal(prior[1].depth, maps[1][0])
     assert bench_reader.count(bench_reader.read_views(path, 2)) == bench_reader.count(
         [a for view in maps for a in view]
