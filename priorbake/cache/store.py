@@ -132,11 +132,12 @@ def compressors(dtype: str, *, channels: int = 1) -> list:
     truncated chunk an error instead of wrong values.
 
     Maps of ``channels`` > 1 (the normals' (H, W, 3) float16) are not
-    shuffled: on model-like normals byte shuffle saved no bytes (0.997 against
-    0.998 of the raw size with a network's noise, 0.184 against 0.174 on a
-    smooth synthetic map) and cost twice the encode and 2-3 x the decode
-    (bench/bench_reader.py --sweep; Blosc records the shuffle in every chunk's
-    header, so any reader decodes either)."""
+    shuffled: on a 1 MP normal map like a model's (bench/bench_reader.py's
+    maps) byte shuffle saved no bytes (0.997 against 0.998 of the raw size;
+    0.184 against 0.174 on a bake's smooth synthetic map) and cost twice the
+    encode (3.8 against 2.0 ms) and 3 x the decode (1.2 against 0.4 ms);
+    whole-scene loads (``--sweep``) are the same within noise. Blosc records
+    the shuffle in every chunk's header, so any reader decodes either."""
     if dtype == "bool" or channels > 1:
         return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle"), Crc32cCodec()]
     return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
