@@ -284,11 +284,9 @@ def _bake(
             # The attributes follow the arrays even for a run that stops here;
             # the next run derives them again, so a failure to write them now is no loss.
             with contextlib.suppress(Exception):
-                _finish_attrs(prior, model, writer)
-                prior.finish(commit=False)
+                prior.finish(commit=False, derive=lambda done: _finish_attrs(prior, writer, done))
             raise
-        _finish_attrs(prior, model, writer)
-        summary.status = prior.finish()
+        summary.status = prior.finish(derive=lambda done: _finish_attrs(prior, writer, done))
         cache.finish()
     summary.seconds = time.perf_counter() - started
     return summary
@@ -370,14 +368,15 @@ def _run_passes(original, scene, model, todo, writer, summary, prefetch, pool, e
         fut.cancel()
 
 
-def _finish_attrs(prior: PriorWriter, model: PriorModel, writer: Writer) -> None:
-    """The prior's summary attributes, derived from its per-view arrays alone."""
-    update = summary_attrs(prior)
+def _finish_attrs(prior: PriorWriter, writer: Writer, done: np.ndarray) -> dict:
+    """The prior's summary attributes, derived from its per-view arrays alone
+    (``done``: its (N,) flags)."""
+    update = summary_attrs(prior, done)
     if writer.seams is not None:
         update["windows"] = window_attrs(
             writer.seams.context_views, writer.seams.values.read, prior.names
         )
-    prior.update_attrs(update)
+    return update
 
 
 def bake_passes(

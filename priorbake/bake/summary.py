@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from collections import Counter
 
+import numpy as np
+
 from priorbake.bake.align import acceptance_attrs
 from priorbake.cache.prior_writer import PriorWriter
 from priorbake.models.base import DepthKind
@@ -23,13 +25,14 @@ _NOTE_UNALIGNED = (
 _SPARSE_METHODS = ("sparse", "sparse_weighted", "pass", "pass_weighted")
 
 
-def summary_attrs(prior: PriorWriter) -> dict:
+def summary_attrs(prior: PriorWriter, done: np.ndarray | None = None) -> dict:
     """The ``depth`` and ``normal`` summary of a prior group, derived from its per-view
     state arrays (``done``, ``state/method``, ``state/unaligned_reason``,
     ``state/normal_source``) and its recorded attributes alone, so a resumed bake, a
-    bake over work units and an uninterrupted one end with the same attributes."""
+    bake over work units and an uninterrupted one end with the same attributes
+    (``done``: the (N,) flags, when already read)."""
     attrs = prior.attrs
-    done = prior.done
+    done = prior.done if done is None else done
     depth_kind = DepthKind(attrs["depth"]["kind"])
     mode = attrs.get("options", {}).get("alignment", "view")
     stored = prior.read_state("method")

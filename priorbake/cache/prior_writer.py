@@ -6,6 +6,7 @@ the record of completion; :mod:`priorbake.cache.writer` creates and commits the 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -277,12 +278,19 @@ class PriorWriter:
         attrs = {**self.attrs, **update, "updated": now_utc()}
         write_attrs("prior", self.group, attrs, self.where)
 
-    def finish(self, *, commit: bool = True) -> str:
+    def finish(
+        self, *, commit: bool = True, derive: Callable[[np.ndarray], dict] | None = None
+    ) -> str:
         """Derive ``status`` and ``failed`` from the arrays and commit a staged group
-        (unless not ``commit``: a run that stopped). Returns the status."""
+        (unless not ``commit``: a run that stopped). Returns the status.
+
+        ``derive(done)``, given the (N,) done flags, returns more attributes derived
+        from the arrays; they are written with ``status`` in one update (one read
+        of the flags, and no state where one half of the attributes is new)."""
         done = self.done
         status = "complete" if bool(done.all()) else "partial"
-        self.update_attrs({"status": status, "failed": self.failed(done)})
+        update = {} if derive is None else derive(done)
+        self.update_attrs({**update, "status": status, "failed": self.failed(done)})
         if commit and self.staged is not None:
             # Only a CacheWriter stages a group: units of a shared store write in place.
             from priorbake.cache.writer import CacheWriter  # it imports this module

@@ -9,6 +9,7 @@ import threading
 import numpy as np
 import onnx
 import pytest
+import zarr
 from onnx import TensorProto, helper, numpy_helper
 
 import priorbake
@@ -91,6 +92,36 @@ def test_rerun_resumes_and_skips_done_views(colmap_scene):
     bake(scene, load_model("depth-anything-v2", weights=weights), path)
     again = bake(scene, load_model("depth-anything-v2", weights=weights), path)
     assert again.written == 0 and again.skipped == 5 and again.status == "complete"
+
+
+def test_the_end_of_a_bake_writes_the_derived_attributes_in_one_update(colmap_scene, monkeypatch):
+    """The summary (depth, normal) and status/failed land in one write of the
+    prior's attributes: no write shows the new summary beside the old status.
+    What it wrote is what a plain zarr read of the store's attributes gives."""
+    from priorbake.cache import prior_writer
+    from priorbake.cache.groups import ATTRS_KEY
+
+    info, weights, tmp = colmap_scene
+    scene = load_scene("dtu/scan1", tmp / "data")
+    writes = []
+    real_write = prior_writer.write_attrs
+
+    def write_attrs(kind, group, attrs, where):
+        writes.append(dict(attrs))
+        return real_write(kind, group, attrs, where)
+
+    monkeypatch.setattr(prior_writer, "write_attrs", write_attrs)
+    path = tmp / "cache" / "s.zarr"
+    summary = bake(scene, load_model("depth-anything-v2", weights=weights), path)
+    assert summary.status == "complete"
+    summarised = [w for w in writes if "aligned" in w["depth"]]
+    assert summarised == [writes[-1]]
+    last = writes[-1]
+    assert last["status"] == "complete" and last["failed"] == {}
+    assert last["depth"]["aligned"] == "sparse" and last["normal"]["source"] == "depth"
+    stored = zarr.open_group(str(path), mode="r")["priors/depth-anything-v2"].attrs
+    keys = ("depth", "normal", "status", "failed")
+    assert {k: stored[ATTRS_KEY["prior"]][k] for k in keys} == {k: last[k] for k in keys}
 
 
 class Interrupting:
