@@ -87,8 +87,7 @@ def end_of_bake(path: Path, scene: Scene) -> float:
     with CacheWriter(path, scene) as cw:
         pw = cw.prior("bench", ATTRS, has_confidence=True)
         started = time.perf_counter()
-        pw.update_attrs(summary_attrs(pw))
-        pw.finish()
+        pw.finish(derive=lambda done: summary_attrs(pw, done))  # as bake() ends
         seconds = time.perf_counter() - started
         cw.finish()
     return seconds
