@@ -11,7 +11,7 @@ from __future__ import annotations
 import google_crc32c
 import numpy as np
 
-from priorbake.cache.store import ChunkReader, DamagedChunkError
+from priorbake.cache.store import ChunkReader, DamagedChunkError, read_flags, scalar_damage
 
 __all__ = ["camera_problems", "complete_done_views", "damaged_views"]
 
@@ -59,15 +59,9 @@ def damaged_views(
     chunk that is damaged itself is reported too. Without ``decode`` only the
     checksums are computed: what a rerun does before it decides what to bake.
     """
-    done_reader = ChunkReader(group["done"], names)
     damaged: dict[int, list[str]] = {}
-    done = np.zeros(len(names), dtype=bool)
-    for i in range(len(names)):
-        try:
-            raw = done_reader.read(i) if done_reader.supported else group["done"][i]
-            done[i] = bool(np.asarray(raw).reshape(-1)[0])
-        except DamagedChunkError as exc:
-            damaged.setdefault(i, []).append(str(exc))
+    done = read_flags(group["done"], names, damaged)
+    written = np.flatnonzero(done)
     maps = [
         (ChunkReader(group[k], names), complete_views)
         for k in sorted(group.array_keys())
@@ -79,7 +73,14 @@ def damaged_views(
     for reader, required in maps + state:
         if not (reader.local and reader.per_view):
             continue
-        for view in np.flatnonzero(done):
+        # (N,) arrays (alignment_method, the per-view state): one folder listing,
+        # not a lookup from the root for every view
+        found = scalar_damage(reader.array, written, names, required=required, decode=decode)
+        if found is not None:
+            for i, errors in found.items():
+                damaged.setdefault(i, []).extend(errors)
+            continue
+        for view in written:
             i = int(view)
             try:
                 if decode and reader.supported:

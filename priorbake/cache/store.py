@@ -38,6 +38,7 @@ __all__ = [
     "open_group",
     "read_flags",
     "read_scalars",
+    "scalar_damage",
 ]
 
 _SHUFFLE = {"noshuffle": Blosc.NOSHUFFLE, "shuffle": Blosc.SHUFFLE, "bitshuffle": Blosc.BITSHUFFLE}
@@ -448,22 +449,58 @@ def _written(reader: ChunkReader) -> Iterator[tuple[int, memoryview]]:
         os.close(folder)
 
 
-def read_flags(array) -> np.ndarray:
+def read_flags(
+    array, names: list[str] | None = None, damaged: dict[int, list[str]] | None = None
+) -> np.ndarray:
     """A (N,) bool array chunked one element per chunk, as ``done`` is.
 
     zarr reads it chunk by chunk; here only the chunk files that exist are
-    read (a missing chunk is the fill value, False).
+    read (a missing chunk is the fill value, False). A damaged chunk reads as
+    False, and with ``damaged`` its error (naming the view, ``names``) is
+    appended to ``damaged[view]``.
     """
-    reader = ChunkReader(array)
+    reader = ChunkReader(array, names)
     if not reader.supported or reader.chunk_shape != ():
         return np.asarray(array[...], dtype=bool)
     flags = np.zeros(array.shape[0], dtype=bool)
     for i, raw in _written(reader):
         try:
             flags[i] = bool(reader._decoded(i, reader._checked(i, raw)))
-        except DamagedChunkError:
-            pass  # a damaged flag is no record of completion: the view is baked again
+        except DamagedChunkError as exc:
+            # a damaged flag is no record of completion: the view is baked again
+            if damaged is not None:
+                damaged.setdefault(i, []).append(str(exc))
     return flags
+
+
+def scalar_damage(
+    array, views: np.ndarray, names: list[str] | None, *, required: bool, decode: bool
+) -> dict[int, list[str]] | None:
+    """``{view: [error]}`` of the chunks of ``views`` that are damaged (and, when
+    ``required``, missing), for an array chunked one element per chunk, from one
+    listing of its folder; None when the array is not such a local array (check
+    it chunk by chunk instead). ``decode``: also decompress each chunk."""
+    reader = ChunkReader(array, names)
+    if not (reader.supported and reader.local and reader.chunk_shape == ()):
+        return None
+    wanted = np.zeros(array.shape[0], dtype=bool)
+    wanted[views] = True
+    present = np.zeros(array.shape[0], dtype=bool)
+    damaged: dict[int, list[str]] = {}
+    for i, raw in _written(reader):
+        present[i] = True
+        if not wanted[i]:
+            continue
+        try:
+            checked = reader._checked(i, raw)
+            if decode:
+                reader._decoded(i, checked)
+        except DamagedChunkError as exc:
+            damaged.setdefault(i, []).append(str(exc))
+    if required:
+        for view in np.flatnonzero(wanted & ~present).tolist():
+            damaged.setdefault(view, []).append(str(reader.damaged(view, "is missing")))
+    return damaged
 
 
 def read_scalars(array, names: list[str] | None = None) -> np.ndarray:

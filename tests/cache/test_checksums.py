@@ -11,10 +11,10 @@ import zarr
 from click.testing import CliRunner
 
 import priorbake
-from priorbake.cache import open_cache
+from priorbake.cache import CacheWriter, open_cache
 from priorbake.cli import main
 from priorbake.errors import InputError
-from tests.cache.test_cache import make_scene, maps_for, write_all
+from tests.cache.test_cache import ATTRS, make_scene, maps_for, write_all
 from tests.support.onnx_builders import da2_model
 from tests.support.scenes import write_colmap_scene
 
@@ -206,3 +206,47 @@ def test_a_file_system_without_mmap_reads_by_copy(tmp_path, monkeypatch):
     np.testing.assert_array_equal(
         open_cache(path).prior("p")[0].depth, maps_for(scene.views[0], 0)["depth"]
     )
+
+
+@pytest.mark.parametrize("listing", [True, False], ids=["one-listing", "chunk-by-chunk"])
+def test_damaged_views_of_flags_and_state_from_one_listing(tmp_path, monkeypatch, listing):
+    """The (N,) arrays (done, alignment_method, state/...) are checked from one
+    listing of their folder (store.scalar_damage); the result is the same as
+    checking them chunk by chunk: a damaged done flag is reported and its view
+    not checked further, a required chunk of a done view that is missing is
+    damage, a missing state chunk is not, and views not done are left alone."""
+    from priorbake.cache import integrity, store
+    from priorbake.cache.integrity import damaged_views
+
+    scene = make_scene(tmp_path / "scene", sizes=((8, 6),) * 4)
+    path = tmp_path / "c.zarr"
+    with CacheWriter(path, scene) as cw:
+        pw = cw.prior("p", ATTRS, has_confidence=True)
+        for i in range(3):
+            pw.write_view(i, **maps_for(scene.views[i], i), alignment_method=1)
+        pw.mark_failed(3, "the model returned no prediction for this view")
+        pw.finish()
+        cw.finish()
+    p = path / "priors" / "p"
+    flip = lambda f: f.write_bytes(f.read_bytes()[:-1] + bytes([f.read_bytes()[-1] ^ 1]))  # noqa: E731
+    flip(p / "done" / "c" / "1")
+    garble(p / "state" / "failure" / "c" / "0")
+    (p / "state" / "failure" / "c" / "2").unlink()  # a state chunk may be absent
+    (p / "alignment_method" / "c" / "2").unlink()  # a map's chunk of a done view may not
+    garble(p / "state" / "failure" / "c" / "3")  # view 3 is not done: not checked
+    if not listing:
+        monkeypatch.setattr(integrity, "scalar_damage", lambda *a, **k: None)
+    group = zarr.open_group(str(p), mode="r")
+    names = [v.name for v in scene.views]
+    found = damaged_views(group, names)
+    assert found == {
+        0: [
+            f"{p / 'state' / 'failure'}: the chunk of view 0 (0000.png) fails its crc32c checksum (corrupt or truncated); {HINT}"
+        ],
+        1: [
+            f"{p / 'done'}: the chunk of view 1 (0001.png) fails its crc32c checksum (corrupt or truncated); {HINT}"
+        ],
+        2: [f"{p / 'alignment_method'}: the chunk of view 2 (0002.png) is missing; {HINT}"],
+    }
+    assert damaged_views(group, names, decode=False) == found
+    assert store.read_flags(group["done"]).tolist() == [True, False, True, False]
