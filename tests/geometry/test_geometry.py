@@ -491,3 +491,16 @@ def test_robust_fit_with_thousands_of_points_scores_a_subset_and_keeps_the_line(
     scale, rmse, inliers = robust_fit_scale(x, y0)
     assert scale == pytest.approx(0.7, abs=2e-3) and rmse == pytest.approx(0.002, rel=0.2)
     assert not (inliers & bad).any() and inliers[~bad].mean() > 0.98
+
+
+def test_an_opencv_result_that_is_not_in_dst_is_copied_there():
+    """OpenCV reallocates a ``dst=`` it cannot use instead of failing; the
+    normals kernel then copies the result where it belongs (normals._into)."""
+    from priorbake.geometry.normals import _into
+
+    dst = np.zeros((2, 6), np.float32)
+    _into(np.arange(12, dtype=np.float32), dst)  # a new array, flat
+    np.testing.assert_array_equal(dst, np.arange(12, dtype=np.float32).reshape(2, 6))
+    view = dst[:, :3]
+    _into(view, view)  # already there: left as it is
+    np.testing.assert_array_equal(dst, np.arange(12, dtype=np.float32).reshape(2, 6))
