@@ -70,7 +70,7 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray, dtype: Any = np.float32
     axes = separable_rays(K, (w, h))
     if axes is not None and depth.dtype == np.float32:
         out = np.empty((h, w, 3), dtype=dtype)
-        out[[0, -1]] = np.nan  # the kernel writes every other row
+        out[[0, -1]] = np.nan  # the kernel writes every row but the first and the last
         _normals_separable(depth, K, axes, out)
         return out
     # The path below writes every interior pixel; only the border is NaN by definition.
