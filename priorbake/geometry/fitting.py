@@ -6,6 +6,8 @@ P points, ``...`` any batch axes.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from priorbake.checks import check_shape
@@ -118,6 +120,46 @@ def _score_subset(rng, xs, ys, ws):
     return xs[idx], ys[idx], None if ws is None else ws[idx]
 
 
+#: Candidates scored at once: one (block, P) residual matrix at a time.
+_BLOCK = 64
+
+
+def _least_median(
+    residuals: Callable[[slice], np.ndarray], n: int, weights: np.ndarray | None
+) -> int | None:
+    """The first of ``n`` candidates with the least (weighted) median residual, or None.
+
+    ``residuals(block)`` gives the (B, P) absolute residuals of the candidates
+    in ``block``. A candidate whose median is below the best so far has at
+    least half its points (half the weight) below it, so after the first
+    block only such rows are ranked: the same candidate as ranking every
+    row, and the medians, which cost most of a fit, of a few rows per block.
+    NaN medians rank last.
+    """
+    best, best_score = None, np.inf
+    # sums of positive weights in another order differ by rounding only
+    half = 0.0 if weights is None else 0.5 * float(weights.sum()) * (1.0 - 1e-9)
+    for start in range(0, n, _BLOCK):
+        r = residuals(slice(start, min(start + _BLOCK, n)))
+        rows = np.arange(start, start + len(r))
+        if best is not None:
+            below = r < best_score
+            keep = (
+                below.sum(axis=1) >= (r.shape[1] + 1) // 2
+                if weights is None
+                else below @ weights >= half
+            )
+            if not keep.any():
+                continue
+            r, rows = r[keep], rows[keep]
+        scores = _weighted_median(r, weights)
+        scores = np.where(np.isnan(scores), np.inf, scores)
+        k = int(np.argmin(scores))
+        if scores[k] < best_score:
+            best, best_score = int(rows[k]), float(scores[k])
+    return best
+
+
 def robust_fit_scale_shift(
     x: np.ndarray,
     y: np.ndarray,
@@ -168,23 +210,24 @@ def robust_fit_scale_shift(
     with np.errstate(divide="ignore", invalid="ignore"):
         slopes = (ys[pairs[:, 1]] - ys[pairs[:, 0]]) / dx
         shifts = ys[pairs[:, 0]] - slopes * xs[pairs[:, 0]]
-    # Candidates are scored in blocks: one (block, P) residual matrix at a time.
-    for start in range(0, len(pairs), 64):
-        sl = slice(start, start + 64)
-        ok_block = usable[sl]
-        if not ok_block.any():
-            continue
-        s_blk, t_blk = slopes[sl][ok_block], shifts[sl][ok_block]
-        r = np.abs(sy[None, :] - (s_blk[:, None] * sx[None, :] + t_blk[:, None]))
-        if threshold is None:
-            scores = _weighted_median(r, sw)
-        else:
+    slopes, shifts = slopes[usable], shifts[usable]
+    if threshold is None:
+        k = _least_median(
+            lambda b: np.abs(sy - (slopes[b, None] * sx + shifts[b, None])), len(slopes), sw
+        )
+        if k is not None:
+            best = (float(slopes[k]), float(shifts[k]))
+    else:
+        # Candidates are scored in blocks: one (block, P) residual matrix at a time.
+        for start in range(0, len(slopes), _BLOCK):
+            sl = slice(start, start + _BLOCK)
+            r = np.abs(sy[None, :] - (slopes[sl, None] * sx[None, :] + shifts[sl, None]))
             inside = r <= threshold
             count = inside.sum(axis=1) if sw is None else (inside * sw).sum(axis=1)
             scores = -count.astype(np.float64) + r.mean(axis=1) * 1e-12
-        k = int(np.argmin(scores))
-        if scores[k] < best_score:
-            best, best_score = (float(s_blk[k]), float(t_blk[k])), float(scores[k])
+            k = int(np.argmin(scores))
+            if scores[k] < best_score:
+                best, best_score = (float(slopes[sl][k]), float(shifts[sl][k])), float(scores[k])
     if best is None:
         best = _lstsq_line(xs, ys, ws)
     s, t = best
@@ -243,13 +286,8 @@ def robust_fit_scale(
     picks = rng.choice(n_ok, size=min(max(int(iterations), 1), n_ok), replace=False, p=p)
     candidates = ys[picks] / xs[picks]
     sx, sy, sw = _score_subset(rng, xs, ys, ws)
-    scores = np.concatenate(
-        [
-            _weighted_median(np.abs(sy[None, :] - c[:, None] * sx[None, :]), sw)
-            for c in np.array_split(candidates, max(1, len(candidates) // 64))
-        ]
-    )
-    s = float(candidates[int(np.argmin(scores))])
+    k = _least_median(lambda b: np.abs(sy - candidates[b, None] * sx), len(candidates), sw)
+    s = float(candidates[0 if k is None else k])
     y_span = float(np.ptp(ys)) or 1.0
     for _ in range(3):
         signed = ys - s * xs

@@ -504,3 +504,31 @@ def test_an_opencv_result_that_is_not_in_dst_is_copied_there():
     view = dst[:, :3]
     _into(view, view)  # already there: left as it is
     np.testing.assert_array_equal(dst, np.arange(12, dtype=np.float32).reshape(2, 6))
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_least_median_ranks_only_rows_that_can_win_and_picks_the_same_candidate(weighted):
+    """After its first block, ``fitting._least_median`` takes the median only of
+    rows with half their points (half the weight) below the best so far. The
+    candidate is the first with the least median of all the rows, as a brute
+    force ranking finds it, wherever it lies, ties included."""
+    from priorbake.geometry import fitting
+
+    rng = np.random.default_rng(11)
+    for trial in range(200):
+        n, p = int(rng.integers(1, 300)), int(rng.integers(1, 40))
+        r = np.abs(rng.normal(size=(n, p))) * rng.uniform(0.5, 2.0, (n, 1))
+        r = np.round(r, int(rng.integers(0, 3)))  # ties between rows and within a row
+        w = rng.uniform(0.0, 1.0, p) ** 2 + 1e-3 if weighted else None
+        full = fitting._weighted_median(r, w)
+        assert fitting._least_median(lambda b, r=r: r[b], n, w) == int(np.argmin(full)), trial
+    # the best candidate last, behind blocks of rows that cannot beat the first,
+    # its median (1.3425) just below the first's (1.35)
+    r = np.tile(np.linspace(1.0, 2.0, 9), (fitting._BLOCK * 3, 1))
+    r[0] *= 0.9
+    r[-1] *= 0.895
+    assert fitting._least_median(lambda b: r[b], len(r), None) == len(r) - 1
+    # a NaN median ranks last, as if the row were not there
+    r[[0, -1]] = np.nan
+    assert fitting._least_median(lambda b: r[b], len(r), None) == 1
+    assert fitting._least_median(lambda b: r[b][:0], 0, None) is None
