@@ -245,26 +245,34 @@ def timed_fresh(fn, *args, cold_files=None) -> float:
     return json.loads(out.stdout.strip().splitlines()[-1])["seconds"]
 
 
-def blosc_chain(cname: str, clevel: int, shuffle: str, normal_shuffle: str | None = None):
-    """Compressors for every map (``normal_shuffle``: another shuffle for the normals)."""
+def blosc_chain(
+    cname: str,
+    clevel: int,
+    shuffle: str,
+    normal_shuffle: str | None = None,
+    normal_clevel: int | None = None,
+):
+    """Compressors for every map (``normal_shuffle``, ``normal_clevel``: others for the normals)."""
     from zarr.codecs import BloscCodec, Crc32cCodec
 
     def compressors(dtype: str, *, channels: int = 1) -> list:
         if dtype == "bool":
             return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle"), Crc32cCodec()]
         chosen = normal_shuffle if channels > 1 and normal_shuffle else shuffle
-        return [BloscCodec(cname=cname, clevel=clevel, shuffle=chosen), Crc32cCodec()]
+        level = normal_clevel if channels > 1 and normal_clevel is not None else clevel
+        return [BloscCodec(cname=cname, clevel=level, shuffle=chosen), Crc32cCodec()]
 
     return compressors
 
 
 _CANDIDATES = {
-    "lz4 shuffle, normals noshuffle (the default)": ("lz4", 5, "shuffle", "noshuffle"),
-    "lz4 shuffle": ("lz4", 5, "shuffle", None),
-    "lz4 bitshuffle": ("lz4", 5, "bitshuffle", None),
-    "zstd-1 shuffle": ("zstd", 1, "shuffle", None),
-    "zstd-1 bitshuffle": ("zstd", 1, "bitshuffle", None),
-    "blosclz shuffle": ("blosclz", 5, "shuffle", None),
+    "lz4 shuffle, normals noshuffle (the default)": ("lz4", 5, "shuffle", "noshuffle", None),
+    "lz4 shuffle, normals stored (clevel 0)": ("lz4", 5, "shuffle", "noshuffle", 0),
+    "lz4 shuffle": ("lz4", 5, "shuffle", None, None),
+    "lz4 bitshuffle": ("lz4", 5, "bitshuffle", None, None),
+    "zstd-1 shuffle": ("zstd", 1, "shuffle", None, None),
+    "zstd-1 bitshuffle": ("zstd", 1, "bitshuffle", None, None),
+    "blosclz shuffle": ("blosclz", 5, "shuffle", None, None),
 }
 
 
@@ -274,9 +282,10 @@ def prior_bytes(cache: Path) -> int:
 
 def sweep(tmp: Path, scene: Scene, all_maps, n: int, npy_bytes: int, repeats: int) -> None:
     print("codec sweep (each with crc32c; prior.load(), 4 threads; median of", repeats, "):")
-    for label, (cname, clevel, shuffle, normal_shuffle) in _CANDIDATES.items():
-        path = tmp / f"sweep-{cname}-{shuffle}-{normal_shuffle}.zarr"
-        write_cache(path, scene, all_maps, blosc_chain(cname, clevel, shuffle, normal_shuffle))
+    for label, (cname, clevel, shuffle, normal_shuffle, normal_clevel) in _CANDIDATES.items():
+        path = tmp / f"sweep-{cname}-{shuffle}-{normal_shuffle}-{normal_clevel}.zarr"
+        chain = blosc_chain(cname, clevel, shuffle, normal_shuffle, normal_clevel)
+        write_cache(path, scene, all_maps, chain)
         os.sync()
         files = files_under(path)
         cold = [timed(read_load, path, n, 4, cold_files=files) for _ in range(repeats)]

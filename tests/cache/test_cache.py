@@ -526,24 +526,44 @@ def test_a_state_array_created_by_another_writer_meanwhile_is_opened(tmp_path):
     ]
 
 
-def test_normals_are_stored_unshuffled_and_shuffled_normals_of_older_stores_read_the_same(
-    tmp_path, scene
+@pytest.mark.parametrize(
+    "older_codec",
+    [
+        {"clevel": 5, "shuffle": "shuffle"},  # normals as written until 2026-12-21
+        {"clevel": 5, "shuffle": "noshuffle"},  # then, until level 0
+    ],
+)
+def test_normals_are_stored_uncompressed_and_normals_of_older_stores_read_the_same(
+    tmp_path, scene, older_codec
 ):
-    """The normal array is Blosc-LZ4 without shuffle (its float16 triples gain
-    nothing from it, docs/cache-format.md), every other map with byte shuffle;
-    a store written when normals were shuffled reads to the same values,
-    through priorbake's reader and through zarr."""
-    from priorbake.cache.store import ChunkReader, ChunkWriter, compressors
+    """The normal array is Blosc-LZ4 at level 0 without shuffle (a model's
+    float16 triples gain nothing from either, docs/cache-format.md), every
+    other map level 5 with byte shuffle; a store written when normals were
+    compressed reads to the same values, through priorbake's reader and
+    through zarr."""
+    from zarr.codecs import BloscCodec, Crc32cCodec
+
+    from priorbake.cache.store import ChunkReader, ChunkWriter
 
     path = tmp_path / "c.zarr"
     maps = maps_for(scene.views[1], 1)
     with CacheWriter(path, scene) as cw:
         cw.prior("p", ATTRS, has_confidence=True).write_view(1, **maps)
     group = zarr.open_group(str(path), mode="r")["priors/p"]
-    shuffles = {
-        k: group[k].metadata.codecs[1].shuffle.value for k in ("normal", "depth", "confidence")
+    blosc = {
+        k: (group[k].metadata.codecs[1].clevel, group[k].metadata.codecs[1].shuffle.value)
+        for k in ("normal", "depth", "confidence")
     }
-    assert shuffles == {"normal": "noshuffle", "depth": "shuffle", "confidence": "shuffle"}
+    assert blosc == {
+        "normal": (0, "noshuffle"),
+        "depth": (5, "shuffle"),
+        "confidence": (5, "shuffle"),
+    }
+    chunk = (path / "priors" / "p" / "normal" / "c" / "1" / "0" / "0" / "0").read_bytes()
+    assert chunk[2] & 0x2  # Blosc's flag for a block copied, not compressed
+    assert (
+        len(chunk) == 16 + 2 * int(np.prod(group["normal"].shape[1:])) + 4
+    )  # header, copy, crc32c
     view = open_cache(path).prior("p")[1]
     np.testing.assert_array_equal(
         view.normal, np.asarray(maps["normal"], np.float16).astype(np.float32)
@@ -553,12 +573,13 @@ def test_normals_are_stored_unshuffled_and_shuffled_normals_of_older_stores_read
         shape=group["normal"].shape,
         chunks=group["normal"].chunks,
         dtype="float16",
-        compressors=compressors("float16"),  # byte shuffle, as normals were written before
+        compressors=[BloscCodec(cname="lz4", **older_codec), Crc32cCodec()],
         fill_value=np.nan,
     )
-    assert older.metadata.codecs[1].shuffle.value == "shuffle"
     stored = np.asarray(group["normal"][1])
     ChunkWriter(older).write(1, stored)
+    raw = (tmp_path / "older" / "c" / "1" / "0" / "0" / "0").read_bytes()
+    assert raw[2] & 0x1 == (older_codec["shuffle"] == "shuffle")  # Blosc's header flags
     np.testing.assert_array_equal(
         ChunkReader(older).read(1).view(np.uint16), stored.view(np.uint16)
     )
