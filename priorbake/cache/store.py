@@ -413,9 +413,27 @@ class ChunkReader(_DirectChunks):
         if out.shape == shape and out.dtype == self.dtype and out.flags.c_contiguous:
             self._decompress(index, raw, out)
             return
-        chunk = _SCRATCH.chunk(shape, self.dtype)
-        self._decompress(index, raw, chunk)
+        chunk = self._copied(raw)
+        if chunk is None:
+            chunk = _SCRATCH.chunk(shape, self.dtype)
+            self._decompress(index, raw, chunk)
         copy_cast(chunk[:h, :w], out)
+
+    def _copied(self, raw: memoryview) -> np.ndarray | None:
+        """The chunk as stored in a Blosc container that holds a plain copy of it
+        (level 0, the normals; or data Blosc could not compress), read in place,
+        or None. Blosc 1's header: byte 2 flags (0x2 copied), bytes 4-8 the
+        chunk's size, 12-16 the container's; a copy follows the 16-byte header,
+        unshuffled. A cast reads it there instead of from a decompressed copy
+        (a 2 MP normal map: 11.5 MB less to copy)."""
+        if (
+            len(raw) == 16 + self.nbytes
+            and raw[2] & 0x2
+            and int.from_bytes(raw[4:8], "little") == self.nbytes
+            and int.from_bytes(raw[12:16], "little") == len(raw)
+        ):
+            return np.frombuffer(raw, self.dtype, offset=16).reshape(self.chunk_shape)
+        return None
 
 
 def _written(reader: ChunkReader) -> Iterator[tuple[int, memoryview]]:
