@@ -132,19 +132,15 @@ def compressors(dtype: str, *, channels: int = 1) -> list:
     priorbake writes (bench/bench_reader.py). The checksum makes a corrupt or
     truncated chunk an error instead of wrong values.
 
-    Maps of ``channels`` > 1 (the normals' (H, W, 3) float16) are stored in
-    Blosc's container uncompressed (level 0: a copy after the header). On a
-    1 MP normal map like a model's (bench/bench_reader.py's maps) LZ4 found
-    nothing to take (0.998 of the raw size without shuffle, 0.997 with it)
-    and cost 1.7 ms to encode against 0.2 at level 0 (3.6 with shuffle);
-    whole-scene loads were the same within noise, and a scene of 49 views,
-    1 in 7 of them NaN-padded, took 1.2 % more bytes. Blosc records the
-    level and shuffle in every chunk's header, so stores written before
-    (normals compressed, or shuffled) read the same."""
-    if dtype == "bool":
+    Maps of ``channels`` > 1 (the normals' (H, W, 3) float16) are not
+    shuffled: on a 1 MP normal map like a model's (bench/bench_reader.py's
+    maps) byte shuffle saved no bytes (0.997 against 0.998 of the raw size;
+    0.184 against 0.174 on a bake's smooth synthetic map) and cost twice the
+    encode (3.8 against 2.0 ms) and 3 x the decode (1.2 against 0.4 ms);
+    whole-scene loads (``--sweep``) are the same within noise. Blosc records
+    the shuffle in every chunk's header, so any reader decodes either."""
+    if dtype == "bool" or channels > 1:
         return [BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle"), Crc32cCodec()]
-    if channels > 1:
-        return [BloscCodec(cname="lz4", clevel=0, shuffle="noshuffle"), Crc32cCodec()]
     return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
 
 
@@ -413,27 +409,9 @@ class ChunkReader(_DirectChunks):
         if out.shape == shape and out.dtype == self.dtype and out.flags.c_contiguous:
             self._decompress(index, raw, out)
             return
-        chunk = self._copied(raw)
-        if chunk is None:
-            chunk = _SCRATCH.chunk(shape, self.dtype)
-            self._decompress(index, raw, chunk)
+        chunk = _SCRATCH.chunk(shape, self.dtype)
+        self._decompress(index, raw, chunk)
         copy_cast(chunk[:h, :w], out)
-
-    def _copied(self, raw: memoryview) -> np.ndarray | None:
-        """The chunk as stored in a Blosc container that holds a plain copy of it
-        (level 0, the normals; or data Blosc could not compress), read in place,
-        or None. Blosc 1's header: byte 2 flags (0x2 copied), bytes 4-8 the
-        chunk's size, 12-16 the container's; a copy follows the 16-byte header,
-        unshuffled. A cast reads it there instead of from a decompressed copy
-        (a 2 MP normal map: 11.5 MB less to copy)."""
-        if (
-            len(raw) == 16 + self.nbytes
-            and raw[2] & 0x2
-            and int.from_bytes(raw[4:8], "little") == self.nbytes
-            and int.from_bytes(raw[12:16], "little") == len(raw)
-        ):
-            return np.frombuffer(raw, self.dtype, offset=16).reshape(self.chunk_shape)
-        return None
 
 
 def _written(reader: ChunkReader) -> Iterator[tuple[int, memoryview]]:

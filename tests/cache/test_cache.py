@@ -526,44 +526,24 @@ def test_a_state_array_created_by_another_writer_meanwhile_is_opened(tmp_path):
     ]
 
 
-@pytest.mark.parametrize(
-    "older_codec",
-    [
-        {"clevel": 5, "shuffle": "shuffle"},  # normals as written until 2026-12-21
-        {"clevel": 5, "shuffle": "noshuffle"},  # then, until level 0
-    ],
-)
-def test_normals_are_stored_uncompressed_and_normals_of_older_stores_read_the_same(
-    tmp_path, scene, older_codec
+def test_normals_are_stored_unshuffled_and_shuffled_normals_of_older_stores_read_the_same(
+    tmp_path, scene
 ):
-    """The normal array is Blosc-LZ4 at level 0 without shuffle (a model's
-    float16 triples gain nothing from either, docs/cache-format.md), every
-    other map level 5 with byte shuffle; a store written when normals were
-    compressed reads to the same values, through priorbake's reader and
-    through zarr."""
-    from zarr.codecs import BloscCodec, Crc32cCodec
-
-    from priorbake.cache.store import ChunkReader, ChunkWriter
+    """The normal array is Blosc-LZ4 without shuffle (its float16 triples gain
+    nothing from it, docs/cache-format.md), every other map with byte shuffle;
+    a store written when normals were shuffled reads to the same values,
+    through priorbake's reader and through zarr."""
+    from priorbake.cache.store import ChunkReader, ChunkWriter, compressors
 
     path = tmp_path / "c.zarr"
     maps = maps_for(scene.views[1], 1)
     with CacheWriter(path, scene) as cw:
         cw.prior("p", ATTRS, has_confidence=True).write_view(1, **maps)
     group = zarr.open_group(str(path), mode="r")["priors/p"]
-    blosc = {
-        k: (group[k].metadata.codecs[1].clevel, group[k].metadata.codecs[1].shuffle.value)
-        for k in ("normal", "depth", "confidence")
+    shuffles = {
+        k: group[k].metadata.codecs[1].shuffle.value for k in ("normal", "depth", "confidence")
     }
-    assert blosc == {
-        "normal": (0, "noshuffle"),
-        "depth": (5, "shuffle"),
-        "confidence": (5, "shuffle"),
-    }
-    chunk = (path / "priors" / "p" / "normal" / "c" / "1" / "0" / "0" / "0").read_bytes()
-    assert chunk[2] & 0x2  # Blosc's flag for a block copied, not compressed
-    assert (
-        len(chunk) == 16 + 2 * int(np.prod(group["normal"].shape[1:])) + 4
-    )  # header, copy, crc32c
+    assert shuffles == {"normal": "noshuffle", "depth": "shuffle", "confidence": "shuffle"}
     view = open_cache(path).prior("p")[1]
     np.testing.assert_array_equal(
         view.normal, np.asarray(maps["normal"], np.float16).astype(np.float32)
@@ -573,57 +553,13 @@ def test_normals_are_stored_uncompressed_and_normals_of_older_stores_read_the_sa
         shape=group["normal"].shape,
         chunks=group["normal"].chunks,
         dtype="float16",
-        compressors=[BloscCodec(cname="lz4", **older_codec), Crc32cCodec()],
+        compressors=compressors("float16"),  # byte shuffle, as normals were written before
         fill_value=np.nan,
     )
+    assert older.metadata.codecs[1].shuffle.value == "shuffle"
     stored = np.asarray(group["normal"][1])
     ChunkWriter(older).write(1, stored)
-    raw = (tmp_path / "older" / "c" / "1" / "0" / "0" / "0").read_bytes()
-    assert raw[2] & 0x1 == (older_codec["shuffle"] == "shuffle")  # Blosc's header flags
     np.testing.assert_array_equal(
         ChunkReader(older).read(1).view(np.uint16), stored.view(np.uint16)
     )
     np.testing.assert_array_equal(np.asarray(older[1]).view(np.uint16), stored.view(np.uint16))
-
-
-def test_a_copied_blosc_chunk_is_cast_from_where_it_lies_and_reads_as_zarr_reads_it(tmp_path):
-    """A level-0 chunk (the normals) holds a plain copy after Blosc's 16-byte
-    header: ``read_into`` casts from it in place (store.ChunkReader._copied),
-    to the same float32 values zarr decodes; a compressed chunk, or a copied
-    one whose header does not match its size, goes through Blosc."""
-    import google_crc32c
-    from zarr.codecs import BloscCodec, Crc32cCodec
-
-    from priorbake.cache.store import ChunkReader, DamagedChunkError
-
-    values = np.tile(np.float16([0.25, -0.5, 0.75]), (2, 5, 7, 1))  # LZ4 compresses it at level 5
-    values[0, 1, 2] = np.nan
-    values[1, 3] = [[0.1, 0.2, -0.3]]
-    for level, copied in ((0, True), (5, False)):
-        array = zarr.create_array(
-            str(tmp_path / f"level{level}"),
-            shape=values.shape,
-            chunks=(1, 5, 7, 3),
-            dtype="float16",
-            compressors=[BloscCodec(cname="lz4", clevel=level, shuffle="noshuffle"), Crc32cCodec()],
-            fill_value=np.nan,
-        )
-        array[...] = values
-        reader = ChunkReader(array)
-        raw = reader.verify(1, required=True)
-        found = reader._copied(raw)
-        assert (found is not None) == copied
-        if copied:
-            assert np.shares_memory(found, np.frombuffer(raw, np.uint8))
-        for i in range(2):
-            out = np.empty((4, 6, 3), np.float32)  # cropped and cast: not decoded in place
-            reader.read_into(i, out, required=True)
-            np.testing.assert_array_equal(out, np.asarray(array[i])[:4, :6].astype(np.float32))
-    # a copied chunk whose header gives another size is damage, not a short read
-    path = tmp_path / "level0" / "c" / "1" / "0" / "0" / "0"
-    body = bytearray(path.read_bytes()[:-4])
-    body[4:8] = (len(body) - 8).to_bytes(4, "little")
-    path.write_bytes(bytes(body) + google_crc32c.value(bytes(body)).to_bytes(4, "little"))
-    level0 = zarr.open_array(str(tmp_path / "level0"), mode="r")
-    with pytest.raises(DamagedChunkError, match="holds"):
-        ChunkReader(level0).read_into(1, np.empty((4, 6, 3), np.float32), required=True)
