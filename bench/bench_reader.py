@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import statistics
 import sys
 import tempfile
@@ -280,6 +281,27 @@ def prior_bytes(cache: Path) -> int:
     return sum(os.path.getsize(f) for f in files_under(cache) if "/priors/bench/" in f)
 
 
+def unaligned_view_bytes(tmp: Path, chain) -> float:
+    """Bytes of an unaligned view's depth and normals (all NaN, as a bake writes a
+    view it cannot align) with these codecs, of their raw size: the benchmark's
+    maps are dense, and a codec that stores dense maps well may store these whole."""
+    import zarr
+
+    stored = raw = 0
+    for name, dtype, shape in (("depth", "float32", (H, W)), ("normal", "float16", (H, W, 3))):
+        folder = tmp / f"nan-{name}.zarr"
+        shutil.rmtree(folder, ignore_errors=True)
+        array = zarr.create_array(
+            str(folder), shape=(1, *shape), chunks=(1, *shape), dtype=dtype, fill_value=np.nan,
+            compressors=chain(dtype, channels=shape[-1] if len(shape) == 3 else 1),
+            config={"write_empty_chunks": True},
+        )  # fmt: skip
+        array[0] = np.full(shape, np.nan, dtype)
+        stored += sum(os.path.getsize(f) for f in files_under(folder / "c"))
+        raw += array.nbytes
+    return stored / raw
+
+
 def sweep(tmp: Path, scene: Scene, all_maps, n: int, npy_bytes: int, repeats: int) -> None:
     print("codec sweep (each with crc32c; prior.load(), 4 threads; median of", repeats, "):")
     for label, (cname, clevel, shuffle, normal_shuffle, normal_clevel) in _CANDIDATES.items():
@@ -292,7 +314,8 @@ def sweep(tmp: Path, scene: Scene, all_maps, n: int, npy_bytes: int, repeats: in
         warm = [timed(read_load, path, n, 4) for _ in range(repeats)]
         print(
             f"  {label:44s} bytes {prior_bytes(path) / npy_bytes:.3f} x npy | cold "
-            f"{statistics.median(cold):.2f} s | warm {statistics.median(warm):.2f} s"
+            f"{statistics.median(cold):.2f} s | warm {statistics.median(warm):.2f} s | an "
+            f"unaligned view's depth + normals {unaligned_view_bytes(tmp, chain):.3f} x raw"
         )
     print("decode threads (the default codec; prior.load(); median of", repeats, "):")
     path = tmp / "cache.zarr"

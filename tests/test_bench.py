@@ -67,3 +67,20 @@ def test_reader_codec_sweep_writes_the_codec_it_names(bench_path, tmp_path):
     assert bench_reader.count(bench_reader.read_views(path, 2)) == bench_reader.count(
         [a for view in maps for a in view]
     )
+
+
+def test_reader_sweep_measures_an_unaligned_views_nan_maps(bench_path, tmp_path):
+    """The sweep's maps are dense; the view a bake cannot align is all NaN, which
+    LZ4 at level 5 stores in a few bytes and level 0 (which saved 1.5 ms of a
+    dense normal map's encode) stores whole: the sweep prints both."""
+    bench_reader = importlib.import_module("bench_reader")
+    default = bench_reader.unaligned_view_bytes(
+        tmp_path, bench_reader.blosc_chain("lz4", 5, "shuffle", "noshuffle")
+    )
+    stored = bench_reader.unaligned_view_bytes(
+        tmp_path, bench_reader.blosc_chain("lz4", 5, "shuffle", "noshuffle", normal_clevel=0)
+    )
+    raw_normal = bench_reader.H * bench_reader.W * 3 * 2
+    raw = bench_reader.H * bench_reader.W * 4 + raw_normal
+    assert default < 0.01
+    assert stored == pytest.approx(raw_normal / raw, abs=0.01)
