@@ -29,18 +29,21 @@ __all__ = [
 
 #: The floor of a bake: open the same ONNX file with onnxruntime's defaults
 #: and run it once per forward pass on inputs of the same shapes. Nothing of
-#: priorbake is imported.
+#: priorbake is imported. A session that does not get the first provider asked
+#: for (CUDA where onnxruntime cannot use it) is an error, not a CPU floor.
 FLOOR_SCRIPT = r"""
 import json, sys, time
 import numpy as np
 import onnxruntime as ort
 path, name, shapes = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
-outputs, threads = json.loads(sys.argv[4]), int(sys.argv[5])
+outputs, threads, providers = json.loads(sys.argv[4]), int(sys.argv[5]), json.loads(sys.argv[6])
 options = ort.SessionOptions()
 options.log_severity_level = 3
 if threads:
     options.intra_op_num_threads = threads
-session = ort.InferenceSession(path, sess_options=options, providers=["CPUExecutionProvider"])
+session = ort.InferenceSession(path, sess_options=options, providers=providers)
+if session.get_providers()[0] != providers[0]:
+    sys.exit(f"floor: asked for {providers[0]}, got {session.get_providers()}")
 rng = np.random.default_rng(0)
 inside = 0.0
 for shape in shapes:
@@ -82,10 +85,14 @@ def floor_command(
     shapes: list[list[int]],
     outputs: list[str] | None = None,
     threads: int = 0,
+    providers: list[str] | None = None,
 ) -> list[str]:
     """The floor script's command: ``shapes`` one input shape per run; ``outputs``
-    the outputs asked for (None: all); ``threads`` intra-op threads (0: onnxruntime's default)."""
+    the outputs asked for (None: all); ``threads`` intra-op threads (0: onnxruntime's
+    default); ``providers`` the execution providers, best first (None: the CPU's)."""
+    providers = providers or ["CPUExecutionProvider"]
     args = [str(model), input_name, json.dumps(shapes), json.dumps(outputs), str(threads)]
+    args.append(json.dumps(providers))
     return [sys.executable, "-c", FLOOR_SCRIPT, *args]
 
 

@@ -56,6 +56,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from _process import alternate, env_with, floor_command, json_line, run_timed  # noqa: E402
 
 from priorbake.bake.pipeline import bake  # noqa: E402
+from priorbake.models.onnx import providers_for  # noqa: E402
 from priorbake.models.registry import load_model  # noqa: E402
 from priorbake.scene import load_scene  # noqa: E402
 from tests.support.onnx_builders import conv_standin, da2_model  # noqa: E402
@@ -73,7 +74,7 @@ def input_shapes(scene_dir: Path, weights: Path) -> list[list[int]]:
     return shapes
 
 
-def bake_command(scene: Path, weights: Path, cache: Path) -> list[str]:
+def bake_command(scene: Path, weights: Path, cache: Path, device: str = "cpu") -> list[str]:
     return [
         sys.executable,
         "-m",
@@ -88,7 +89,7 @@ def bake_command(scene: Path, weights: Path, cache: Path) -> list[str]:
         "--cache-dir",
         str(cache),
         "--device",
-        "cpu",
+        device,
     ]
 
 
@@ -101,22 +102,27 @@ def in_model_seconds(stdout: str) -> float:
     return float(found.group(1))
 
 
-def overhead(tmp: Path, scene: Path, weights: Path, pairs: int, modes: list[str]) -> dict:
+def overhead(
+    tmp: Path, scene: Path, weights: Path, pairs: int, modes: list[str], device: str = "cpu"
+) -> dict:
     """Per helper mode (``wait``: helpers wait while a pass runs, the default on the CPU;
-    ``overlap``: they run beside it at nice +10): the bake against the floor, interleaved."""
+    ``overlap``: they run beside it at nice +10): the bake against the floor, interleaved,
+    both on ``device``'s execution providers."""
     shapes = input_shapes(scene, weights)
     cache = tmp / "cache"
+    providers = providers_for(device)
 
     def bake_with(mode: str):
         env = env_with(str(ROOT))
         env["PRIORBAKE_HELPERS"] = mode
-        return lambda: run_timed(bake_command(scene, weights, cache), env=env)
+        return lambda: run_timed(bake_command(scene, weights, cache, device), env=env)
 
     results = alternate(
         pairs,
         measured={mode: bake_with(mode) for mode in modes},
         floor=lambda: run_timed(
-            floor_command(str(weights), "image", shapes), env=env_with(str(ROOT))
+            floor_command(str(weights), "image", shapes, providers=providers),
+            env=env_with(str(ROOT)),
         ),
         before=lambda: shutil.rmtree(cache, ignore_errors=True),
     )

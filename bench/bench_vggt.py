@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from _process import alternate, env_with, floor_command, json_line, run_timed  # noqa: E402
 
+from priorbake.models.onnx import providers_for  # noqa: E402
 from priorbake.models.vggt.model import VGGTModel  # noqa: E402
 from priorbake.scene import load_scene  # noqa: E402
 from priorbake.scene.images import load_image  # noqa: E402
@@ -52,12 +53,13 @@ def overhead(
     layers: int,
     channels: int,
     pairs: int,
+    device: str = "cpu",
 ) -> dict:
     write_colmap_scene(tmp / "scene", n_views=views, size=size, n_points=20 * views)
     weights = tmp / "vggt.onnx"
     vggt_model(weights, work_layers=layers, work_channels=channels)
     scene = load_scene(str(tmp / "scene"))
-    model = VGGTModel.load(weights, "cpu", max_frames=max_frames)
+    model = VGGTModel.load(weights, "cpu", max_frames=max_frames)  # the plan and shapes only
     batches = model.plan(scene)
     shapes = []
     for b in batches:
@@ -69,15 +71,17 @@ def overhead(
     cache = tmp / "cache"
     command = [
         sys.executable, "-m", "priorbake", "run", "--model", "vggt", "--weights", str(weights),
-        "--scene", str(tmp / "scene"), "--cache-dir", str(cache), "--device", "cpu",
+        "--scene", str(tmp / "scene"), "--cache-dir", str(cache), "--device", device,
         "--max-frames", str(max_frames),
     ]  # fmt: skip
+    providers = providers_for(device)
     env = env_with(str(ROOT))
     res = alternate(
         pairs,
         measured=lambda: run_timed(command, env=env),
         floor=lambda: run_timed(
-            floor_command(str(weights), model.roles["images"], shapes, wanted), env=env
+            floor_command(str(weights), model.roles["images"], shapes, wanted, providers=providers),
+            env=env,
         ),
         before=lambda: shutil.rmtree(cache, ignore_errors=True),
     )

@@ -84,3 +84,51 @@ def test_reader_sweep_measures_an_unaligned_views_nan_maps(bench_path, tmp_path)
     raw = bench_reader.H * bench_reader.W * 4 + raw_normal
     assert default < 0.01
     assert stored == pytest.approx(raw_normal / raw, abs=0.01)
+
+
+def test_gpu_benchmark_runs_its_comparison_and_says_when_it_has_no_cuda(
+    bench_path, tmp_path, monkeypatch, capsys
+):
+    """bench_gpu.py (issue 12's GPU target) is prepared for a CUDA machine; here it
+    runs the same comparison on the CPU provider at toy sizes, and without CUDA its
+    default prints why it skipped, naming the providers onnxruntime has."""
+    import onnxruntime as ort
+
+    bench_gpu = importlib.import_module("bench_gpu")
+    toy = "--pairs 1 --views 2 --size 160x120 --channels 4 --layers 1 --vggt-views 4"
+    toy += " --vggt-size 64x48 --max-frames 2 --vggt-layers 1 --vggt-channels 4 --device cpu"
+    monkeypatch.setattr(sys, "argv", ["bench_gpu.py", *toy.split()])
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    bench_gpu.main()
+    out = capsys.readouterr().out
+    assert "Depth-Anything V2 contract: ran on CPUExecutionProvider" in out
+    assert "VGGT contract: ran on CPUExecutionProvider" in out
+    assert "the model's own time" in out
+    if "CUDAExecutionProvider" not in ort.get_available_providers():
+        monkeypatch.setattr(sys, "argv", ["bench_gpu.py"])
+        bench_gpu.main()
+        line = capsys.readouterr().out.strip()
+        assert line.startswith("skipped: onnxruntime ") and "has no CUDAExecutionProvider" in line
+        assert "CPUExecutionProvider" in line
+
+
+def test_the_floor_refuses_a_provider_it_did_not_get(bench_path, tmp_path):
+    """Asked for CUDA where onnxruntime cannot use it, onnxruntime runs the session
+    on the CPU with a warning; the floor script exits instead of timing a CPU floor."""
+    import onnxruntime as ort
+    from _process import floor_command, run_timed
+
+    from tests.support.onnx_builders import da2_model
+
+    if "CUDAExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this onnxruntime has CUDA: there is no missing provider to refuse")
+    weights = tmp_path / "t.onnx"
+    da2_model(weights)
+    command = floor_command(
+        str(weights), "image", [[1, 3, 28, 28]], providers=["CUDAExecutionProvider"]
+    )
+    with pytest.raises(RuntimeError, match="floor: asked for CUDAExecutionProvider"):
+        run_timed(command)
+    assert (
+        "session_run_s" in run_timed(floor_command(str(weights), "image", [[1, 3, 28, 28]])).stdout
+    )
