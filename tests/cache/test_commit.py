@@ -174,3 +174,31 @@ def test_a_reader_during_creation_gets_one_line(tmp_path, scene):
         f"{path}: the cache is being created by a running priorbake (pid {holder['pid']} on "
         f"{holder['host']}); open it when that run has finished"
     )
+
+
+def test_a_simulated_kill_leaves_no_zarr_write_landing_after_it(tmp_path, monkeypatch):
+    """A Killed raised in one of zarr's concurrent chunk writes reaches the caller
+    while zarr's IO thread goes on with the others, where a real kill stops them
+    all; killed_at waits for them (tests.support.crashes.settle_zarr), so that no
+    write lands while a rerun removes what the kill left."""
+    import os
+    import time
+
+    import zarr
+    from zarr.storage import _local
+
+    real_put = _local._put
+
+    def slow_put(path, value, exclusive=False):
+        time.sleep(0.05)
+        return real_put(path, value, exclusive)
+
+    array = zarr.create_array(str(tmp_path / "a"), shape=(16,), chunks=(1,), dtype="f8")
+    monkeypatch.setattr(_local, "_put", slow_put)
+    with pytest.raises(Killed), killed_at(1):
+        array[...] = np.arange(16.0)
+    chunks = tmp_path / "a" / "c"
+    landed = sorted(os.listdir(chunks))
+    assert 0 < len(landed) < 32  # some chunks and partial files, not all 16 chunks
+    time.sleep(0.3)
+    assert sorted(os.listdir(chunks)) == landed
