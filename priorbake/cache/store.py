@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import mmap
 import os
@@ -38,6 +39,7 @@ __all__ = [
     "open_group",
     "read_flags",
     "read_scalars",
+    "settle_io",
     "scalar_damage",
 ]
 
@@ -589,3 +591,26 @@ class ChunkWriter(_DirectChunks):
             )
             return
         self.path(index).unlink(missing_ok=True)
+
+
+def settle_io(timeout: float = 60.0) -> None:
+    """Wait for the work zarr's event loop still has in flight.
+
+    zarr writes an array's chunks concurrently: when one write fails (a full
+    disk, an interrupt) the error reaches the caller while the others go on in
+    zarr's IO thread. A writer that stops on an error waits for them before it
+    removes what it staged and releases the store's lock, so that no write of
+    its lands after another writer took the lock.
+    """
+    sync = sys.modules.get("zarr.core.sync")
+    loop = None if sync is None else sync.loop[0]
+    if loop is None or loop.is_closed() or not loop.is_running():
+        return
+
+    async def drain() -> None:
+        me = asyncio.current_task()
+        pending = [t for t in asyncio.all_tasks() if t is not me]
+        if pending:
+            await asyncio.wait(pending, timeout=timeout)
+
+    asyncio.run_coroutine_threadsafe(drain(), loop).result(timeout + 5)

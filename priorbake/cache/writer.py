@@ -45,6 +45,7 @@ from priorbake.cache.store import (
     consolidate,
     create_array,
     open_group,
+    settle_io,
 )
 from priorbake.cache.versions import migrate_store, read_element, stamp
 from priorbake.errors import InputError
@@ -208,15 +209,22 @@ class CacheWriter:
             else:
                 self._create(replace=False)
         except BaseException:
-            self.lock.release()
+            self._unlock(stopped=True, drop_staging=False)  # the next run cleans up
             raise
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None:
-            # Nothing staged survives a run that stopped (a rerun stages again).
-            with contextlib.suppress(OSError):
-                _remove(self.path / STAGING)
+        # Nothing staged survives a run that stopped (a rerun stages again).
+        self._unlock(stopped=exc_type is not None, drop_staging=True)
+
+    def _unlock(self, *, stopped: bool, drop_staging: bool) -> None:
+        if stopped:
+            # zarr writes an array's chunks and metadata concurrently: the other
+            # writes of a call that failed land first, under the lock.
+            settle_io()
+            if drop_staging:
+                with contextlib.suppress(OSError):
+                    _remove(self.path / STAGING)
         self.lock.release()
 
     def _scene_attrs(self) -> dict:

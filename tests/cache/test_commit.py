@@ -179,8 +179,8 @@ def test_a_reader_during_creation_gets_one_line(tmp_path, scene):
 def test_a_simulated_kill_leaves_no_zarr_write_landing_after_it(tmp_path, monkeypatch):
     """A Killed raised in one of zarr's concurrent chunk writes reaches the caller
     while zarr's IO thread goes on with the others, where a real kill stops them
-    all; killed_at waits for them (tests.support.crashes.settle_zarr), so that no
-    write lands while a rerun removes what the kill left."""
+    all; killed_at waits for them (store.settle_io), so that no write lands while
+    a rerun removes what the kill left."""
     import os
     import time
 
@@ -202,3 +202,50 @@ def test_a_simulated_kill_leaves_no_zarr_write_landing_after_it(tmp_path, monkey
     assert 0 < len(landed) < 32  # some chunks and partial files, not all 16 chunks
     time.sleep(0.3)
     assert sorted(os.listdir(chunks)) == landed
+
+
+def test_a_writer_stopped_by_a_failed_zarr_write_lets_its_other_writes_land_before_it_unlocks(
+    tmp_path, scene, monkeypatch
+):
+    """A full disk fails one of zarr's concurrent chunk writes while the others go
+    on in zarr's IO thread. The writer waits for them (store.settle_io) before it
+    drops its staging folder and releases the lock: none lands after that, and
+    the next writer completes."""
+    import errno
+    import time
+
+    import zarr
+    from zarr.storage import _local
+
+    from priorbake.cache import lock as lock_module
+
+    path = tmp_path / "c.zarr"
+    bake(path, scene, views=[])
+    real_put, real_release = _local._put, lock_module.StoreLock.release
+    seen_at_release = []
+
+    def files():  # but the lock file, which release() removes
+        return sorted(str(p) for p in path.rglob("*") if p.name != LOCK_NAME)
+
+    def failing_put(target, value, exclusive=False):
+        if "/extra/c/" in str(target):
+            if str(target).endswith("/c/0"):
+                raise OSError(errno.ENOSPC, "No space left on device", str(target))
+            time.sleep(0.05)  # the writes beside the failed one are still going
+        return real_put(target, value, exclusive)
+
+    def release(self):
+        seen_at_release.append(files())
+        real_release(self)
+
+    monkeypatch.setattr(lock_module.StoreLock, "release", release)
+    with pytest.raises(OSError, match="No space left"), CacheWriter(path, scene):
+        extra = zarr.create_array(str(path / "extra"), shape=(16,), chunks=(1,), dtype="f8")
+        monkeypatch.setattr(_local, "_put", failing_put)
+        extra[...] = np.arange(1.0, 17.0)  # no chunk equals the fill value, so each is written
+    time.sleep(0.3)
+    after = files()
+    assert seen_at_release == [after]
+    assert 0 < sum("/extra/c/" in p for p in after) < 16
+    monkeypatch.setattr(_local, "_put", real_put)
+    assert bake(path, scene) == "complete"

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import os
-import sys
 from collections.abc import Iterator
 
-__all__ = ["Killed", "killed_at", "settle_zarr"]
+from priorbake.cache.store import settle_io
+
+__all__ = ["Killed", "killed_at"]
 
 
 class Killed(BaseException):
@@ -36,30 +36,9 @@ def killed_at(k: int | None) -> Iterator[list[int]]:
         yield calls
     finally:
         try:
-            settle_zarr()
+            # A Killed in one of zarr's concurrent writes reaches the caller while
+            # the others go on, where a real kill stops them all; waiting for them
+            # leaves what a kill a moment later would have left.
+            settle_io()
         finally:
             os.rename, os.replace = real["rename"], real["replace"]
-
-
-def settle_zarr(timeout: float = 60.0) -> None:
-    """Wait for the work zarr's event loop still has in flight.
-
-    zarr writes an array's chunks concurrently: a :class:`Killed` raised in one
-    of them reaches the caller while the others go on in zarr's IO thread,
-    where a real kill stops them all. Waiting for them leaves what a kill a
-    moment later would have left, instead of writes that land while the test
-    (or the rerun it starts) reads or removes the store: a rerun's removal of
-    the staging folder once failed so, with "Directory not empty".
-    """
-    sync = sys.modules.get("zarr.core.sync")
-    loop = None if sync is None else sync.loop[0]
-    if loop is None or loop.is_closed() or not loop.is_running():
-        return
-
-    async def drain() -> None:
-        me = asyncio.current_task()
-        pending = [t for t in asyncio.all_tasks() if t is not me]
-        if pending:
-            await asyncio.wait(pending, timeout=timeout)
-
-    asyncio.run_coroutine_threadsafe(drain(), loop).result(timeout + 5)
