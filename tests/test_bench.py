@@ -113,21 +113,21 @@ def test_gpu_benchmark_runs_its_comparison_and_says_when_it_has_no_cuda(
 
 
 def test_the_floor_refuses_a_provider_it_did_not_get(bench_path, tmp_path):
-    """Asked for CUDA where onnxruntime cannot use it, onnxruntime runs the session
-    on the CPU with a warning; the floor script exits instead of timing a CPU floor."""
+    """Asked for a provider onnxruntime cannot use (CUDA on a CPU build), onnxruntime
+    runs the session on the CPU with a warning; the floor script exits instead of
+    timing a CPU floor."""
     import onnxruntime as ort
     from _process import floor_command, run_timed
 
     from tests.support.onnx_builders import da2_model
 
-    if "CUDAExecutionProvider" in ort.get_available_providers():
-        pytest.skip("this onnxruntime has CUDA: there is no missing provider to refuse")
+    missing = next(
+        p for p in ort.get_all_providers() if p not in ort.get_available_providers()
+    )  # every build lacks most of them
     weights = tmp_path / "t.onnx"
     da2_model(weights)
-    command = floor_command(
-        str(weights), "image", [[1, 3, 28, 28]], providers=["CUDAExecutionProvider"]
-    )
-    with pytest.raises(RuntimeError, match="floor: asked for CUDAExecutionProvider"):
+    command = floor_command(str(weights), "image", [[1, 3, 28, 28]], providers=[missing])
+    with pytest.raises(RuntimeError, match=f"floor: asked for {missing}"):
         run_timed(command)
     assert (
         "session_run_s" in run_timed(floor_command(str(weights), "image", [[1, 3, 28, 28]])).stdout
