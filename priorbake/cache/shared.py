@@ -195,8 +195,10 @@ class SharedStore:
         """Create the store if it is not there (once, under the creation lock), else check it."""
         if not self._exists():
             if not self.creator:
+                # Only wait: creating it again would rewrite the cameras under the
+                # first unit while it reads them.
                 self._wait_for(self._exists, "the store")
-            if not remote.is_remote(self.location):
+            elif not remote.is_remote(self.location):
                 self._cache_writer().__exit__(None, None, None)
             else:
                 self._create()

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+import zarr
 from click.testing import CliRunner
 
 from priorbake.cache.reader import open_cache
@@ -109,3 +110,32 @@ def test_remote_units_wait_for_the_scene_s_first_unit(dataset, serial_stores, s3
     finish_done(units, always=True)
     url = f"{s3_bucket}/{SCENES[0]}.zarr"
     assert_stores_equal(zarr_store(url, read_only=True), serial_stores[("vggt", SCENES[0])])
+
+
+def test_a_unit_that_waited_for_the_store_does_not_create_it_again(dataset, s3_bucket, monkeypatch):
+    """A later unit that found no store waits for the first; once the first made it, the
+    later one must only read it. Rewriting it would race the first unit's reads of the
+    cameras (a CI run once read view sizes of (0, 0) from a half-rewritten ``sizes``)."""
+    from priorbake.cache import shared
+    from priorbake.cache.remote import zarr_store
+    from priorbake.scene import load_scene
+
+    scene = load_scene(SCENES[0], dataset["data"])
+    url = f"{s3_bucket}/{SCENES[0]}.zarr"
+    stamps = iter(f"2026-01-01T00:00:{s:02d}+00:00" for s in range(60))
+    monkeypatch.setattr(shared, "_now", lambda: next(stamps))
+    slept = []
+
+    def first_unit_creates_it(seconds):
+        # The waiting unit's first poll: the scene's first unit makes the store meanwhile.
+        if not slept:
+            shared.SharedStore(url, scene, creator=True).open()
+        slept.append(seconds)
+
+    monkeypatch.setattr(shared.time, "sleep", first_unit_creates_it)
+    later = shared.SharedStore(url, scene, creator=False).open()
+    assert len(slept) == 1
+    root = zarr.open_group(zarr_store(url, read_only=True), mode="r").attrs["priorbake"]
+    assert root["created"] == "2026-01-01T00:00:00+00:00"
+    assert root["updated"] == "2026-01-01T00:00:00+00:00"
+    np.testing.assert_array_equal(later.info.sizes, [v.size for v in scene.views])
