@@ -11,6 +11,7 @@ an S3-compatible service); the ``s3`` extra installs s3fs.
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from typing import TypeAlias
 
@@ -24,6 +25,7 @@ __all__ = [
     "list_names",
     "list_stores",
     "read_text",
+    "storage_error",
     "store_location",
     "write_text",
     "zarr_store",
@@ -69,7 +71,71 @@ def _filesystem(location: str):
             f"{location}: object storage needs the 's3' extra ({exc.name} is not installed): "
             f"pip install 'priorbake[s3]'"
         ) from None
+    _check_bucket(fs, location, path)
     return fs, path
+
+
+#: (protocol, endpoint, bucket) of the buckets this process has reached.
+_REACHED: set[tuple[str, str, str]] = set()
+
+
+def _endpoint() -> str:
+    return _storage_options().get("endpoint_url") or "AWS's default endpoint"
+
+
+def storage_error(exc: BaseException, location: Location | None = None) -> InputError | None:
+    """One line for an object-storage failure the user can act on (no credentials, an
+    endpoint that does not answer, access denied), or None for any other error.
+
+    ``location``: the URL the error is about, when the caller knows it (botocore's
+    connection errors name the object's URL themselves).
+    """
+    # botocore raises these; it is loaded only where a remote store was opened.
+    boto = sys.modules.get("botocore.exceptions")
+    what = None
+    if boto is not None and isinstance(
+        exc, (boto.NoCredentialsError, boto.PartialCredentialsError)
+    ):
+        what = (
+            f"no credentials for object storage ({exc}); set AWS_ACCESS_KEY_ID and "
+            f"AWS_SECRET_ACCESS_KEY (or AWS_PROFILE)"
+        )
+    elif boto is not None and isinstance(exc, boto.ConnectionError):
+        what = (
+            f"cannot reach the object store at {_endpoint()} ({exc}); check AWS_ENDPOINT_URL "
+            f"and the network"
+        )
+    elif isinstance(exc, PermissionError):
+        what = f"access denied ({exc}); check the credentials' permissions on the bucket"
+    if what is None:
+        return None
+    where = f"{location}: " if location is not None else ""
+    return InputError(f"{where}{what}, then rerun the same command (what is written is kept)")
+
+
+def _check_bucket(fs, location: str, path: str) -> None:
+    """Reach the bucket once per process, so that a wrong endpoint, missing credentials or
+    a missing bucket is one line before any work, not a traceback from inside zarr."""
+    protocol = location.split("://", 1)[0]
+    if protocol not in ("s3", "s3a"):
+        return
+    bucket = path.split("/", 1)[0]
+    key = (protocol, _endpoint(), bucket)
+    if key in _REACHED:
+        return
+    try:
+        fs.info(bucket)
+    except FileNotFoundError:
+        raise InputError(
+            f"{location}: bucket '{bucket}' does not exist at {_endpoint()}; create it "
+            f"or check the URL (and AWS_ENDPOINT_URL)"
+        ) from None
+    except Exception as exc:
+        error = storage_error(exc, location)
+        if error is None:
+            raise
+        raise error from None
+    _REACHED.add(key)
 
 
 def zarr_store(location: Location, *, read_only: bool = False):
@@ -78,6 +144,7 @@ def zarr_store(location: Location, *, read_only: bool = False):
         return str(location)
     from zarr.storage import FsspecStore
 
+    _filesystem(str(location))  # the bucket reached, or one line saying why not
     try:
         return FsspecStore.from_url(
             str(location), storage_options=_storage_options(), read_only=read_only

@@ -88,6 +88,15 @@ def user_errors() -> Iterator[None]:
         raise UserError(str(exc)) from None
     except OSError as exc:
         raise UserError(os_error_line(exc)) from None
+    except Exception as exc:
+        from priorbake.cache.remote import storage_error
+
+        # An object store that stops answering part way through (the bucket was
+        # reached when the store was opened).
+        error = storage_error(exc)
+        if error is None:
+            raise
+        raise UserError(str(error)) from None
 
 
 DEVICES = ["auto", "cpu", "cuda", "tensorrt", "coreml", "dml"]

@@ -139,3 +139,106 @@ def test_a_unit_that_waited_for_the_store_does_not_create_it_again(dataset, s3_b
     assert root["created"] == "2026-01-01T00:00:00+00:00"
     assert root["updated"] == "2026-01-01T00:00:00+00:00"
     np.testing.assert_array_equal(later.info.sizes, [v.size for v in scene.views])
+
+
+def _run_args(dataset, cache_dir: str) -> list[str]:
+    return [
+        "run",
+        "--model",
+        "depth-anything-v2",
+        "--scene",
+        SCENES[0],
+        "--data-root",
+        str(dataset["data"]),
+        "--cache-dir",
+        cache_dir,
+        "--weights",
+        str(dataset["weights"]["depth-anything-v2"]),
+    ]
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_missing_bucket_is_one_line_naming_it(dataset, s3_bucket):
+    missing = "s3://priors-no-such-bucket/priors"
+    result = CliRunner().invoke(main, _run_args(dataset, missing))
+    assert result.exit_code == 2, result.output
+    endpoint = __import__("os").environ["AWS_ENDPOINT_URL"]
+    assert result.output.splitlines()[-1] == (
+        f"Error: {missing}/{SCENES[0]}.zarr/zarr.json: bucket 'priors-no-such-bucket' does not "
+        f"exist at {endpoint}; create it or check the URL (and AWS_ENDPOINT_URL)"
+    )
+    inspect = CliRunner().invoke(main, ["inspect", f"{missing}/{SCENES[0]}.zarr"])
+    assert inspect.exit_code == 2
+    assert "bucket 'priors-no-such-bucket' does not exist" in inspect.output.splitlines()[-1]
+
+
+def test_an_endpoint_that_does_not_answer_is_one_line(dataset, monkeypatch):
+    pytest.importorskip("s3fs", reason="s3fs is not installed (the 's3' extra)")
+    endpoint = f"http://127.0.0.1:{_closed_port()}"  # nothing listens: refused at once
+    for key, value in {
+        "AWS_ENDPOINT_URL": endpoint,
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+        "AWS_MAX_ATTEMPTS": "1",  # botocore's retries would take ~10 s
+    }.items():
+        monkeypatch.setenv(key, value)
+    result = CliRunner().invoke(main, _run_args(dataset, "s3://priors-unreachable/priors"))
+    assert result.exit_code == 2, result.output
+    line = result.output.splitlines()[-1]
+    assert line.startswith(
+        f"Error: s3://priors-unreachable/priors/{SCENES[0]}.zarr/zarr.json: cannot reach the "
+        f"object store at {endpoint} (Could not connect to the endpoint URL: "
+    ), line
+    assert line.endswith(
+        "check AWS_ENDPOINT_URL and the network, then rerun the same command (what is written is kept)"
+    )
+    assert "Traceback" not in result.output
+
+
+def test_missing_credentials_are_one_line(dataset, s3_bucket, monkeypatch, tmp_path):
+    import s3fs
+
+    for key in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_PROFILE", "AWS_SESSION_TOKEN"):
+        monkeypatch.delenv(key, raising=False)
+    # No credentials file, and never the instance-metadata address (169.254.169.254).
+    monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", str(tmp_path / "none"))
+    monkeypatch.setenv("AWS_CONFIG_FILE", str(tmp_path / "none"))
+    monkeypatch.setenv("AWS_EC2_METADATA_DISABLED", "true")
+    s3fs.S3FileSystem.clear_instance_cache()
+    result = CliRunner().invoke(main, _run_args(dataset, s3_bucket))
+    assert result.exit_code == 2, result.output
+    assert result.output.splitlines()[-1] == (
+        f"Error: {s3_bucket}/{SCENES[0]}.zarr/zarr.json: no credentials for object storage "
+        f"(Unable to locate credentials); set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY "
+        f"(or AWS_PROFILE), then rerun the same command (what is written is kept)"
+    )
+
+
+def test_a_connection_lost_part_way_is_one_line_and_other_errors_pass_through(monkeypatch):
+    import click
+    from botocore.exceptions import EndpointConnectionError
+
+    from priorbake.cli.common import user_errors
+
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")
+    url = "http://127.0.0.1:9/b/s.zarr/priors/p/depth/c/3/0/0"
+    with pytest.raises(click.ClickException) as caught:
+        with user_errors():
+            raise EndpointConnectionError(endpoint_url=url)
+    assert caught.value.exit_code == 2
+    assert caught.value.message == (
+        f"cannot reach the object store at http://127.0.0.1:9 (Could not connect to the endpoint "
+        f'URL: "{url}"); check AWS_ENDPOINT_URL and the network, then rerun the same command '
+        f"(what is written is kept)"
+    )
+    with pytest.raises(ZeroDivisionError):
+        with user_errors():
+            raise ZeroDivisionError("not a storage error")
