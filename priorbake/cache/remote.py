@@ -85,7 +85,8 @@ def _endpoint() -> str:
 
 def storage_error(exc: BaseException, location: Location | None = None) -> InputError | None:
     """One line for an object-storage failure the user can act on (no credentials, an
-    endpoint that does not answer, access denied), or None for any other error.
+    endpoint that does not answer), or None for any other error (an OSError such as
+    access denied has its own line).
 
     ``location``: the URL the error is about, when the caller knows it (botocore's
     connection errors name the object's URL themselves).
@@ -105,8 +106,6 @@ def storage_error(exc: BaseException, location: Location | None = None) -> Input
             f"cannot reach the object store at {_endpoint()} ({exc}); check AWS_ENDPOINT_URL "
             f"and the network"
         )
-    elif isinstance(exc, PermissionError):
-        what = f"access denied ({exc}); check the credentials' permissions on the bucket"
     if what is None:
         return None
     where = f"{location}: " if location is not None else ""
@@ -125,6 +124,8 @@ def _check_bucket(fs, location: str, path: str) -> None:
         return
     try:
         fs.info(bucket)
+    except PermissionError:
+        pass  # a policy may grant a prefix and not the bucket: the store's own calls decide
     except FileNotFoundError:
         raise InputError(
             f"{location}: bucket '{bucket}' does not exist at {_endpoint()}; create it "

@@ -242,3 +242,35 @@ def test_a_connection_lost_part_way_is_one_line_and_other_errors_pass_through(mo
     with pytest.raises(ZeroDivisionError):
         with user_errors():
             raise ZeroDivisionError("not a storage error")
+
+
+def test_credentials_that_may_not_read_the_bucket_s_root_still_bake(
+    dataset, s3_bucket, monkeypatch
+):
+    """A policy may grant a prefix and not the bucket itself: the bucket check's denial is
+    left to the store's own calls, which here succeed."""
+    import s3fs
+
+    from priorbake.cache import remote
+
+    real_info = s3fs.S3FileSystem._info
+    bucket = s3_bucket.split("://", 1)[1].split("/", 1)[0]
+    denied = []
+
+    async def info(self, path, *args, **kwargs):
+        if path.strip("/") == bucket:
+            denied.append(path)
+            raise PermissionError(13, "Access Denied", path)
+        return await real_info(self, path, *args, **kwargs)
+
+    # The async method: fsspec makes each instance's sync `info` from it.
+    monkeypatch.setattr(s3fs.S3FileSystem, "_info", info)
+    s3fs.S3FileSystem.clear_instance_cache()
+    monkeypatch.setattr(remote, "_REACHED", set())
+    result = CliRunner().invoke(main, _run_args(dataset, s3_bucket))
+    assert result.exit_code == 0, result.output
+    assert denied
+    status = CliRunner().invoke(
+        main, ["status", f"{s3_bucket}/{SCENES[0]}.zarr", "--prior", "depth-anything-v2"]
+    )
+    assert status.exit_code == 0 and "6/6 views done, complete" in status.output
