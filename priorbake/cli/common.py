@@ -16,7 +16,9 @@ from priorbake.entry import INTERRUPTED, TERMINATED
 from priorbake.errors import InputError, PriorbakeError, RunFailed, Terminated
 
 __all__ = [
+    "BAKE_FAILURE",
     "DEVICES",
+    "EXPORT_FAILURE",
     "Interrupted",
     "RateColumn",
     "UserError",
@@ -58,26 +60,43 @@ def interrupted(exc: KeyboardInterrupt) -> Interrupted:
 
 
 _OS_HINTS = {
-    errno.EROFS: "the file system is read-only: pass a writable --cache-dir",
-    errno.ENOSPC: "the disk is full: free space, then rerun the same command to resume",
-    errno.EDQUOT: "the disk quota is exceeded: free space, then rerun the same command to resume",
-    errno.EACCES: "permission denied: check the folder's permissions or pass another --cache-dir",
-    errno.EPERM: "permission denied: check the folder's permissions or pass another --cache-dir",
+    errno.EROFS: "the file system is read-only: pass a writable {option}",
+    errno.ENOSPC: "the disk is full: free space, then rerun the same command{resume}",
+    errno.EDQUOT: "the disk quota is exceeded: free space, then rerun the same command{resume}",
+    errno.EACCES: "permission denied: check the folder's permissions or pass another {option}",
+    errno.EPERM: "permission denied: check the folder's permissions or pass another {option}",
     errno.EFBIG: "the file grew past the size this process may write (ulimit -f)",
 }
 
+#: What a bake's failure leaves: its finished views (a rerun resumes from them).
+BAKE_FAILURE = {
+    "option": "--cache-dir",
+    "resume": " to resume",
+    "kept": "the views already written are kept",
+}
+#: What an export's failure leaves: nothing changed (it renames its files in last).
+EXPORT_FAILURE = {"option": "--out", "resume": "", "kept": "nothing in the folder was changed"}
 
-def os_error_line(exc: OSError) -> str:
-    """``<path>: <what>; <what to do>`` for an OSError (the views already written are kept)."""
+
+def os_error_line(exc: OSError, failure: dict | None = None) -> str:
+    """``<path>: <what>; <what to do> (<what is kept>)`` for an OSError.
+
+    ``failure``: the command's option for where it writes and what a failure keeps
+    (:data:`BAKE_FAILURE`, the default, or :data:`EXPORT_FAILURE`).
+    """
+    words = failure or BAKE_FAILURE
     path = exc.filename if exc.filename is not None else "(unknown file)"
     what = exc.strerror or exc.__class__.__name__
-    hint = _OS_HINTS.get(exc.errno or 0, "check the path, then rerun the same command to resume")
-    return f"{path}: {what}; {hint} (the views already written are kept)"
+    hint = _OS_HINTS.get(exc.errno or 0, "check the path, then rerun the same command{resume}")
+    return f"{path}: {what}; {hint.format(**words)} ({words['kept']})"
 
 
 @contextmanager
-def user_errors() -> Iterator[None]:
-    """Turn the library's errors into one ``Error: ...`` line and its exit code."""
+def user_errors(failure: dict | None = None) -> Iterator[None]:
+    """Turn the library's errors into one ``Error: ...`` line and its exit code.
+
+    ``failure``: as for :func:`os_error_line`.
+    """
     try:
         yield
     except InputError as exc:
@@ -87,7 +106,7 @@ def user_errors() -> Iterator[None]:
     except PriorbakeError as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:
-        raise UserError(os_error_line(exc)) from None
+        raise UserError(os_error_line(exc, failure)) from None
     except Exception as exc:
         from priorbake.cache.remote import storage_error
 

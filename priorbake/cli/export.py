@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from priorbake.cli.common import out, user_errors
+from priorbake.cli.common import EXPORT_FAILURE, out, user_errors
 
 FORMAT_NAMES = ["cmgs", "nerfstudio", "npy", "ply"]
 
@@ -45,6 +45,11 @@ FORMAT_NAMES = ["cmgs", "nerfstudio", "npy", "ply"]
     type=click.FloatRange(min=0.0, min_open=True),
     help="ply: average the points in voxels of this size (scene units).",
 )
+@click.option(
+    "--partial",
+    is_flag=True,
+    help="Export the done views of a prior that has views not done (cmgs needs every view).",
+)
 def export(
     cache_path: str,
     prior_name: str,
@@ -55,11 +60,12 @@ def export(
     split: str | None,
     min_confidence: float | None,
     voxel_size: float | None,
+    partial: bool,
 ) -> None:
     """Write a cached prior in the layout another trainer reads."""
     from priorbake.export.registry import export_cache
 
-    with user_errors():
+    with user_errors(EXPORT_FAILURE):
         result = export_cache(
             cache_path,
             prior_name,
@@ -70,6 +76,7 @@ def export(
             split=split,
             min_confidence=min_confidence,
             voxel_size=voxel_size,
+            partial=partial,
         )
     meta = result.metadata
     what = f"{meta['points']} points" if "points" in meta else f"{meta['views']} views"

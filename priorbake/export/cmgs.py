@@ -23,6 +23,7 @@ exports its consistency confidence (the ``<prior>+consistency`` group that
 
 from __future__ import annotations
 
+import io
 from functools import partial
 from pathlib import Path
 
@@ -36,6 +37,7 @@ from priorbake.export.common import (
     fill_nearest,
     require_scene_depth,
     unique_stems,
+    write_bytes,
 )
 
 __all__ = ["TORCH_MISSING", "cmgs_maps", "cmgs_stem", "plan_cmgs"]
@@ -148,8 +150,11 @@ def plan_cmgs(ctx: ExportContext) -> Plan:
     def save(i: int, which: int):
         def write(path: Path) -> None:
             array = np.ascontiguousarray(maps(i)[which], dtype=np.float32)
-            # A fresh tensor, so torch.save stores this map and nothing else.
-            torch.save(torch.from_numpy(array).clone(), path)
+            # A fresh tensor, so torch.save stores this map and nothing else; saved to
+            # memory first, since torch's own file writer reports a full disk without errno.
+            buffer = io.BytesIO()
+            torch.save(torch.from_numpy(array).clone(), buffer)
+            write_bytes(path, buffer.getbuffer())
 
         return write
 

@@ -2,13 +2,18 @@
 
 An export is planned before anything is written: a list of (path, make_writer)
 pairs whose maps are read when their file is written. :func:`run_plan` checks
-every target first and refuses an existing one unless ``overwrite``.
+every target first and refuses an existing one unless ``overwrite``, writes each
+file beside its target under a hidden name, and renames them into place only
+once all are written: an export that fails or is interrupted leaves the folder
+as it was, so rerunning the same command is never refused by its own files.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import shutil
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +33,7 @@ __all__ = [
     "ExportContext",
     "ExportResult",
     "Plan",
+    "STAGING_DIR",
     "Views",
     "encode_normals_png",
     "fill_nearest",
@@ -39,11 +45,17 @@ __all__ = [
     "save_npy",
     "save_text",
     "unique_stems",
+    "write_bytes",
 ]
 
 BLENDER_LAYOUTS = ("blender", "nerf_synthetic", "shiny_blender")
 
-# (path, make_writer): make_writer() returns the function that writes the file.
+#: The hidden folder an export writes into before it renames its files into place.
+STAGING_DIR = ".priorbake-export"
+
+# (path, make_writer): make_writer() returns the function that writes the file (at a
+# staging path: a writer that refers to its final place, such as a relative link, is
+# given that place itself).
 Plan = list[tuple[Path, Callable[[], Callable[[Path], None]]]]
 
 
@@ -74,6 +86,7 @@ class ExportContext:
         split: the Blender split (``train`` for other layouts).
         done: indices of the views done in the prior.
         notes: one line per fact, shown by the CLI.
+        stale: see the field.
     """
 
     cache: Cache
@@ -86,6 +99,9 @@ class ExportContext:
     done: list[int]
     options: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    #: Files of the layout that this export does not write and would leave beside its
+    #: own, from an earlier export (e.g. another prior's confidences).
+    stale: list[Path] = field(default_factory=list)
 
     @property
     def names(self) -> list[str]:
@@ -220,16 +236,25 @@ def encode_normals_png(normal: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(rgb[..., ::-1])
 
 
+def write_bytes(path: Path, data: bytes | memoryview) -> None:
+    """Write a file whole with plain file writes, so that a full disk is an OSError with
+    its errno (numpy's and torch's own writers report it without one)."""
+    with open(path, "wb") as f:
+        f.write(data)
+
+
 def save_npy(array: np.ndarray) -> Callable[[Path], None]:
     def write(path: Path) -> None:
-        np.save(path, np.ascontiguousarray(array, dtype=np.float32))
+        buffer = io.BytesIO()
+        np.save(buffer, np.ascontiguousarray(array, dtype=np.float32))
+        write_bytes(path, buffer.getbuffer())
 
     return write
 
 
 def save_text(text: str) -> Callable[[Path], None]:
     def write(path: Path) -> None:
-        path.write_text(text, encoding="utf-8")
+        write_bytes(path, text.encode("utf-8"))
 
     return write
 
@@ -238,20 +263,42 @@ def save_json(doc: dict) -> Callable[[Path], None]:
     return save_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
 
 
-def run_plan(plan: Plan, overwrite: bool) -> list[Path]:
-    """Check every target, then write them in order."""
+def run_plan(plan: Plan, overwrite: bool, stale: Iterable[Path] = ()) -> list[Path]:
+    """Check every target, write them all aside, then rename them into place.
+
+    ``stale``: files an earlier export left that this one would not replace; they
+    are removed with ``overwrite`` and refused without it.
+    """
     paths = [p for p, _ in plan]
     if len(set(paths)) != len(paths):
         raise InputError("export: two views map to the same file; check the view names")
+    stale = [p for p in stale if p.exists() or p.is_symlink()]
     if not overwrite:
-        for path in paths:
+        for path in [*paths, *stale]:
             if path.exists() or path.is_symlink():
                 raise InputError(
                     f"{path}: already exists; pass --overwrite to replace it, or another --out"
                 )
-    written = []
-    for path, make in plan:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        make()(path)
-        written.append(path)
-    return written
+    # One hidden folder beside the targets (the same file system, so the renames are
+    # atomic), and not in the layout's folders, whose listings trainers read.
+    staging = Path(os.path.commonpath([p.parent for p in paths])) / STAGING_DIR
+    if staging.exists():
+        shutil.rmtree(staging)  # what an export killed part way left
+    try:
+        for path, make in plan:
+            hidden = staging / path.relative_to(staging.parent)
+            hidden.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                make()(hidden)
+            except OSError as exc:
+                if exc.filename is not None:
+                    raise
+                raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+        for path in paths:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(staging / path.relative_to(staging.parent), path)
+        for path in stale:
+            path.unlink()
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return [path for path, _ in plan]

@@ -64,6 +64,7 @@ from priorbake.export.common import (
     require_scene_depth,
     save_json,
     save_npy,
+    write_bytes,
 )
 from priorbake.export.ply import fuse_points, write_ply
 from priorbake.geometry.resample import scale_intrinsics
@@ -258,6 +259,8 @@ def plan_nerfstudio(ctx: ExportContext) -> Plan:
                     partial(_on_view, _confidence_writer, views, i),
                 )
             )
+        else:  # another prior's confidence must not stay beside this one's depth
+            ctx.stale.append(out_dir / "confidences" / f"{stem}.npy")
         if has_normal:
             plan.append(
                 (
@@ -273,7 +276,7 @@ def plan_nerfstudio(ctx: ExportContext) -> Plan:
             )
         meta["frames"].append(frame)
     for link, target in links:
-        plan.append((link, partial(_link_writer, target)))
+        plan.append((link, partial(_link_writer, target, link)))
     plan.append((out_dir / PLY_NAME, lambda: _ply_writer(ctx)))
     plan.append((out_dir / "transforms.json", lambda: save_json(meta)))
     return plan
@@ -345,18 +348,23 @@ def _normal_writer(view, which: int):
             facing = np.zeros(normal.shape, np.float32)
             facing[..., 2] = -1.0
             image = encode_normals_png(facing)
-        if not cv2.imwrite(str(path), image):
-            raise InputError(f"{path}: could not write the PNG; check the folder is writable")
+        ok, png = cv2.imencode(".png", image)
+        if not ok:
+            raise InputError(f"{path}: OpenCV could not encode the PNG")
+        write_bytes(path, png.data)
 
     return write
 
 
-def _link_writer(target: Path):
+def _link_writer(target: Path, final: Path):
+    """A link at ``final`` to ``target``, relative to where it will be (it is written
+    elsewhere first)."""
+
     def write(path: Path) -> None:
         if path.is_symlink() or path.exists():
             path.unlink()
         try:
-            os.symlink(os.path.relpath(target.resolve(), path.parent.resolve()), path)
+            os.symlink(os.path.relpath(target.resolve(), final.parent.resolve()), path)
         except OSError:  # file systems without links get a copy
             shutil.copy2(target, path)
 
@@ -366,6 +374,10 @@ def _link_writer(target: Path):
 def _ply_writer(ctx: ExportContext):
     def write(path: Path) -> None:
         points = _colmap_points(ctx)
+        if points is not None and ctx.options.get("voxel_size") is not None:
+            ctx.notes.append(
+                f"--voxel-size: not used; {PLY_NAME} holds the scene's own sparse points"
+            )
         if points is None:
             from priorbake.export.ply import DEFAULT_MIN_CONFIDENCE
 
