@@ -1,7 +1,9 @@
 """The Ray executor (extra ``ray``): one actor per worker, each with its own model session.
 
-The driver keeps every actor busy with one unit at a time and collects the
-results as they come (the progress bar is the driver's). An actor that dies
+The driver hands a unit to each actor once it has started (opened its model),
+and the next unit to whichever actor ends one, and collects the results as they
+come (the progress bar is the driver's): an actor the cluster cannot place holds
+no unit, so a bake with more workers than the cluster fits still ends. An actor that dies
 (a lost node, a killed process, an out-of-memory kill) is restarted by Ray
 and the unit it was running is retried (``max_restarts`` /
 ``max_task_retries``); the retry runs the unit again whole, which writes the
@@ -17,6 +19,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -29,6 +32,9 @@ __all__ = ["RayOptions", "run_ray"]
 
 #: How often Ray restarts a dead actor and retries the unit it was running.
 RESTARTS = 3
+#: How long the driver waits for the first actor to start (an autoscaling cluster may
+#: add a node for it) before it says the cluster cannot place one.
+START_WAIT_S = 300.0
 
 
 @dataclass(frozen=True)
@@ -47,6 +53,9 @@ class _UnitActor:
     def __init__(self, request: BakeRequest):
         self.runner = UnitRunner(request)
         self.runner.model  # noqa: B018 - open the session now, not on the first unit
+
+    def ready(self) -> bool:
+        return True
 
     def run(self, unit: WorkUnit) -> UnitResult:
         result = self.runner.run(unit)
@@ -102,8 +111,35 @@ def _connect(ray, options: RayOptions) -> bool:
             ) from None
         return False
     cpus = max(1, math.ceil(options.workers * max(options.cpus_per_worker, 1.0)))
-    ray.init(num_cpus=cpus, log_to_driver=False, include_dashboard=False)
+    # "local": a Ray of this run's own, even where `ray start` runs another here
+    # (joining that one would refuse num_cpus).
+    ray.init(address="local", num_cpus=cpus, log_to_driver=False, include_dashboard=False)
+    gpus = float(ray.cluster_resources().get("GPU", 0.0))
+    if options.gpus_per_worker > gpus:
+        ray.shutdown()
+        raise InputError(
+            f"--gpus-per-worker {options.gpus_per_worker:g}: this machine's Ray has {gpus:g} GPUs; "
+            f"pass --gpus-per-worker 0, or join a cluster with GPUs (--ray-address)"
+        )
     return True
+
+
+def _creation_error(exc: BaseException) -> BaseException:
+    """An actor that died opening its model: priorbake's own one-line error where it
+    was one (Ray reports it inside its traceback text), else Ray's."""
+    lines = [line for line in str(exc).splitlines() if "InputError: " in line]
+    if lines:
+        return InputError(lines[-1].split("InputError: ", 1)[1].strip())
+    return exc
+
+
+def _no_start(options: RayOptions, resources: dict) -> InputError:
+    have = ", ".join(f"{k} {v:g}" for k, v in sorted(resources.items()) if k in ("CPU", "GPU"))
+    return InputError(
+        f"no Ray worker started in {START_WAIT_S:.0f} s: the cluster cannot place an actor of "
+        f"--cpus-per-worker {options.cpus_per_worker:g} --gpus-per-worker "
+        f"{options.gpus_per_worker:g} (it has {have or 'no CPU or GPU'}); lower them or add nodes"
+    )
 
 
 def run_ray(
@@ -131,6 +167,7 @@ def run_ray(
         actors = [actor_class.remote(request) for _ in range(min(options.workers, len(units)))]
         queue = list(enumerate(units))
         pending: dict = {}
+        starting = {actor.ready.remote(): actor for actor in actors}
         results: dict[int, UnitResult] = {}
 
         def submit(actor) -> None:
@@ -138,20 +175,35 @@ def run_ray(
                 position, unit = queue.pop(0)
                 pending[actor.run.remote(unit)] = (position, actor)
 
-        for actor in actors:
-            submit(actor)
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
+        deadline = time.monotonic() + START_WAIT_S
+        while pending or (queue and starting):
+            # With a unit running, wait for it; with none, only as long as an actor may take to start.
+            timeout = None if pending else max(0.0, deadline - time.monotonic())
+            ready, _ = ray.wait([*pending, *starting], num_returns=1, timeout=timeout)
+            if not ready:
+                raise _no_start(options, ray.cluster_resources())
+            if ready[0] in starting:
+                actor = starting.pop(ready[0])
+                try:
+                    ray.get(ready[0])
+                except ray.exceptions.RayActorError as exc:
+                    raise _creation_error(exc) from None
+                submit(actor)
+                continue
             position, actor = pending.pop(ready[0])
             try:
                 result = ray.get(ready[0])
             except ray.exceptions.RayTaskError as exc:
                 cause = exc.cause if isinstance(getattr(exc, "cause", None), Exception) else exc
                 raise cause from None
+            except ray.exceptions.RayActorError as exc:
+                raise _creation_error(exc) from None
             results[position] = result
             if on_unit is not None:
                 on_unit(result)
             submit(actor)
+        if queue:
+            raise RuntimeError(f"{len(queue)} units left with no Ray actor to run them")
         return [results[k] for k in range(len(units))]
     finally:
         for actor in actors:

@@ -129,6 +129,8 @@ def test_unreachable_address_is_one_line(dataset, tmp_path):
             "dtu/scan1",
             "--data-root",
             str(dataset["data"]),
+            "--weights",
+            str(dataset["weights"]["depth-anything-v2"]),
             "--cache-dir",
             str(tmp_path),
             "--executor",
@@ -141,4 +143,50 @@ def test_unreachable_address_is_one_line(dataset, tmp_path):
     assert result.output.splitlines()[-1] == (
         f"Error: --ray-address 127.0.0.1:{port}: cannot reach a Ray cluster there "
         "(Connection refused); start one with `ray start --head` or check the address"
+    )
+
+
+def test_more_workers_than_the_cluster_fits_still_end(local_ray, dataset, tmp_path):
+    """Three 1-CPU actors on 2 CPUs: the third is never placed, and must hold no unit
+    (a unit handed to it waited forever)."""
+    req = request(dataset, "depth-anything-v2", tmp_path / "c")
+    units = plan_bake(req)
+    assert len(units) >= 3
+    done: list = []
+    worker = threading.Thread(
+        target=lambda: done.extend(run_ray(req, units, RayOptions(workers=3, cpus_per_worker=1)))
+    )
+    worker.start()
+    worker.join(timeout=240)
+    assert not worker.is_alive(), "the bake waited on an actor the cluster cannot place"
+    assert [r.unit for r in done] == [u.key for u in units]
+    assert len({r.worker for r in done}) <= 2
+
+
+def test_an_actor_the_cluster_cannot_place_is_one_line(local_ray, dataset, tmp_path, monkeypatch):
+    from priorbake.distributed import ray_executor
+    from priorbake.errors import InputError
+
+    monkeypatch.setattr(ray_executor, "START_WAIT_S", 2.0)
+    req = request(dataset, "depth-anything-v2", tmp_path / "c")
+    units = plan_bake(req)
+    with pytest.raises(InputError) as caught:
+        run_ray(req, units, RayOptions(workers=1, gpus_per_worker=1))
+    assert str(caught.value) == (
+        "no Ray worker started in 2 s: the cluster cannot place an actor of --cpus-per-worker 1 "
+        "--gpus-per-worker 1 (it has CPU 2); lower them or add nodes"
+    )
+
+
+def test_a_worker_that_cannot_open_the_model_is_priorbake_s_one_line(local_ray, dataset, tmp_path):
+    from priorbake.errors import InputError
+
+    missing = tmp_path / "missing.onnx"
+    req = request(dataset, "depth-anything-v2", tmp_path / "c", weights=missing)
+    units = plan_bake(req)
+    with pytest.raises(InputError) as caught:
+        run_ray(req, units, RayOptions(workers=1))
+    assert str(caught.value) == (
+        f"weights not found: {missing}; put the ONNX file there or pass --weights (see "
+        "`priorbake models --guide`)"
     )
