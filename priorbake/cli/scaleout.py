@@ -131,14 +131,21 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
     """Plan the bake, pick the shard, run it on the chosen executor, report."""
     from priorbake.distributed.plan import plan_bake
     from priorbake.distributed.units import parse_shard, select_shard
-    from priorbake.errors import InputError, RunFailed
+    from priorbake.errors import InputError, RunFailed, Terminated
+    from priorbake.models.registry import check_weights
 
     for flag, bad in scenes_args.items():
         if bad:
             raise InputError(
                 f"{flag} applies to a serial bake of one scene; drop it for a bake over work units"
             )
-    shard = parse_shard(opts["shard"]) if opts["shard"] else None
+    if opts["shard"] is not None and opts["executor"] == "slurm":
+        raise InputError(
+            "--shard applies to the local and Ray executors: --executor slurm runs every shard "
+            "as an array task (--shards N); drop --shard"
+        )
+    # "" too: an empty shard variable in a job script must not run the whole bake.
+    shard = parse_shard(opts["shard"]) if opts["shard"] is not None else None
     consistency = opts.get("confidence") == "consistency"
     if consistency:
         from priorbake.cache.remote import is_remote
@@ -153,6 +160,8 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
                 "--confidence consistency waits for the bake to end: drop --no-wait, or run "
                 "`priorbake confidence` on each store once its shards have ended"
             )
+    # Here, once, rather than as each worker's failure (a Ray actor's or an array task's).
+    check_weights(request.model, request.weights, request.spec)
     units = plan_bake(request)
     mine = select_shard(units, shard)
     if dry_run:
@@ -167,7 +176,7 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
     if executor == "slurm":
         from priorbake.distributed.slurm import SlurmOptions, submit_shards
 
-        report, _ = submit_shards(
+        submit_shards(
             request,
             SlurmOptions(
                 partition=opts["slurm_partition"],
@@ -177,10 +186,8 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
                 folder=opts["slurm_folder"],
             ),
             wait=not opts["no_wait"],
-            on_line=lambda line: console.print(escape(line)),
+            on_line=lambda line: out.print(escape(line)),
         )
-        for line in report:
-            out.print(escape(line))
         if consistency:
             from priorbake.distributed.local import store_progress
 
@@ -208,10 +215,13 @@ def run_units(request, scenes_args: dict, opts: dict, *, dry_run: bool) -> None:
 
         try:
             _execute(request, mine, opts, on_unit)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             progress.stop()
+            terminated = isinstance(exc, Terminated)
             raise Interrupted(
-                "interrupted; the units written so far are kept: rerun the same command to resume"
+                f"{'terminated (SIGTERM)' if terminated else 'interrupted'}; the units written "
+                f"so far are kept: rerun the same command to resume",
+                143 if terminated else 130,
             ) from None
     from priorbake.distributed.local import finish_done
 
@@ -267,12 +277,19 @@ def _derive_consistency(targets: list[tuple[str, str]]) -> None:
 
 def print_store_table(cache_dir: str, prior: str | None, *, finish: bool = False) -> int:
     """A table of every store under ``cache_dir`` (and its priors); 0 when all are complete."""
+    from pathlib import Path
+
     from rich.table import Table
 
     from priorbake.cache.reader import open_cache
-    from priorbake.cache.remote import list_stores
+    from priorbake.cache.remote import is_remote, list_stores
     from priorbake.distributed.worker import finish as finish_store
+    from priorbake.errors import InputError
 
+    if not is_remote(cache_dir) and not Path(cache_dir).is_dir():
+        raise InputError(
+            f"--cache-dir {cache_dir}: no such folder; pass the folder `priorbake run` baked into"
+        )
     stores = list_stores(cache_dir)
     table = Table(title=f"{len(stores)} stores under {cache_dir}", box=None)
     for column in ("store", "prior", "done", "status"):
@@ -291,7 +308,7 @@ def print_store_table(cache_dir: str, prior: str | None, *, finish: bool = False
                 cache = open_cache(location)
             group = cache.prior(name)
             done = int(group.done.sum())
-            complete &= done == len(group)
+            complete &= done == len(group) and group.attrs["status"] == "complete"
             table.add_row(
                 escape(str(location)), name, f"{done}/{len(group)}", group.attrs["status"]
             )

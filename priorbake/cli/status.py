@@ -45,5 +45,12 @@ def status(cache_path, prior_name, finish, cache_dir):
             sys.exit(1)
         prior = cache.prior(prior_name)
         done = int(prior.done.sum())
-        out.print(f"{prior_name}: {done}/{len(prior)} views done, {prior.attrs['status']}")
-        sys.exit(0 if done == len(prior) else 1)
+        state = prior.attrs["status"]
+        out.print(f"{prior_name}: {done}/{len(prior)} views done, {state}")
+        if done == len(prior) and state != "complete":
+            # A bake over units whose last unit ended before the finishing step ran.
+            out.print(
+                f"  every view is done but the bake was not finished: `priorbake status "
+                f"{cache_path} --prior {prior_name} --finish`"
+            )
+        sys.exit(0 if done == len(prior) and state == "complete" else 1)

@@ -10,6 +10,7 @@ ends last finishes each store whose views are all done.
 
 from __future__ import annotations
 
+import re
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,6 +21,9 @@ from priorbake.distributed.plan import BakeRequest
 from priorbake.errors import InputError
 
 __all__ = ["ShardTask", "SlurmOptions", "submit_shards"]
+
+#: A traceback's exception line: ``module.SomeError: message``.
+_RAISED = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Interrupt|Exit)\b.*: ")
 
 
 @dataclass(frozen=True)
@@ -94,6 +98,16 @@ def _executor(folder: Path, options: SlurmOptions):
     return executor
 
 
+def _task_reason(exc: BaseException) -> str:
+    """The exception line of a failed task's trace (submitit ends its message with the
+    log paths), or the message's last line."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    raised = [line for line in lines if _RAISED.match(line)]
+    if raised:
+        return raised[-1]
+    return lines[-1] if lines else type(exc).__name__
+
+
 def submit_shards(
     request: BakeRequest,
     options: SlurmOptions,
@@ -107,6 +121,7 @@ def submit_shards(
     Args:
         executor: a submitit executor (tests pass a ``LocalExecutor``); default
             a SLURM one with the options' partition, GPUs and time.
+        on_line: called with each report line as it is known (before a failure is raised).
     Returns:
         Report lines (one per task, the stores finished) and the submitit jobs.
     """
@@ -118,13 +133,16 @@ def submit_shards(
         executor = _executor(folder, options)
     task = ShardTask(request, options.shards)
     jobs = executor.map_array(task, list(range(1, options.shards + 1)))
-    lines = [
-        f"submitted {len(jobs)} array tasks ({jobs[0].job_id.split('_')[0]}), logs in {folder}"
-    ]
-    if on_line is not None:
-        on_line(lines[0])
+    lines: list[str] = []
+
+    def say(line: str) -> None:
+        lines.append(line)
+        if on_line is not None:
+            on_line(line)
+
+    say(f"submitted {len(jobs)} array tasks ({jobs[0].job_id.split('_')[0]}), logs in {folder}")
     if not wait:
-        lines.append(
+        say(
             "not waiting: check with `priorbake status <store> --prior NAME` (the last task "
             "finishes each store; `--finish` does it by hand)"
         )
@@ -135,19 +153,19 @@ def submit_shards(
             report = job.result()
         except Exception as exc:  # a task that failed for good: its log says why
             failed += 1
-            first = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
-            lines.append(f"task {job.job_id}: failed ({first}); log {job.paths.stderr}")
+            say(f"task {job.job_id}: failed ({_task_reason(exc)}); log {job.paths.stderr}")
             continue
-        line = (
+        say(
             f"shard {report['shard']}: {report['units']} units, {report['written']} views "
             f"written, {report['skipped']} already done, {len(report['failed'])} failed"
         )
-        lines.append(line)
-        lines += [f"  finished {store}" for store in report["finished"]]
-        lines += [f"  failed {view}: {why}" for view, why in report["failed"].items()]
+        for store in report["finished"]:
+            say(f"  finished {store}")
+        for view, why in report["failed"].items():
+            say(f"  failed {view}: {why}")
     if failed:
         raise InputError(
-            f"{failed} of {len(jobs)} array tasks failed (their logs are under {folder}); "
-            f"rerun the same command to run what is left"
+            f"{failed} of {len(jobs)} array tasks failed (listed above; their logs are under "
+            f"{folder}): fix the cause, then rerun the same command to run what is left"
         )
     return lines, jobs

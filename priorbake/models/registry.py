@@ -9,7 +9,7 @@ from pathlib import Path
 from priorbake.errors import InputError
 from priorbake.models.base import PriorModel
 
-__all__ = ["MODELS", "ModelInfo", "default_weights", "load_model"]
+__all__ = ["MODELS", "ModelInfo", "check_weights", "default_weights", "load_model"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,24 @@ def default_weights(name: str, models_dir: str | Path | None = None) -> Path:
     """``<models-dir>/<name>.onnx``; the folder is PRIORBAKE_MODELS or ./models."""
     folder = Path(models_dir or os.environ.get("PRIORBAKE_MODELS") or "models")
     return folder / f"{name}.onnx"
+
+
+def check_weights(
+    name: str, weights: str | Path | None = None, spec: str | Path | None = None
+) -> Path | None:
+    """The weights a model would load, checked as loading checks them first (there, an
+    ONNX file, its external data whole), without opening a session; None for plane sweep.
+
+    A driver calls it before it hands a bake to workers, so that a missing or broken
+    file is one line here rather than each worker's failure.
+    """
+    if name == "planesweep" and spec is None:
+        return None
+    from priorbake.models.onnx import external_data_files
+
+    path = Path(weights) if weights else default_weights(name)
+    external_data_files(path)
+    return path
 
 
 def load_model(

@@ -121,6 +121,8 @@ def test_no_slurm_here_is_one_line(dataset, tmp_path, monkeypatch):
             "dtu/scan1",
             "--data-root",
             str(dataset["data"]),
+            "--weights",
+            str(dataset["weights"]["depth-anything-v2"]),
             "--cache-dir",
             str(tmp_path),
             "--executor",
@@ -131,4 +133,26 @@ def test_no_slurm_here_is_one_line(dataset, tmp_path, monkeypatch):
     assert result.output.splitlines()[-1] == (
         "Error: --executor slurm: no SLURM here (sbatch is not on PATH); submit from a login "
         "node, or run `priorbake run --shard K/N` in your own job script"
+    )
+
+
+def test_why_a_task_failed_is_said_before_the_error(dataset, tmp_path, local_executor):
+    """Each failed task's reason comes first (it is in its log too); the error is last."""
+    from priorbake.errors import InputError
+
+    missing = tmp_path / "missing.onnx"
+    request = BakeRequest(
+        "depth-anything-v2", SCENES[:1], str(tmp_path / "cache"), str(dataset["data"]), str(missing)
+    )
+    said: list[str] = []
+    with pytest.raises(InputError) as caught:
+        submit_shards(request, SlurmOptions(shards=1), executor=local_executor, on_line=said.append)
+    assert said[0].startswith("submitted 1 array tasks")
+    assert (
+        said[1].startswith("task ")
+        and f"failed (priorbake.errors.InputError: weights not found: {missing};" in said[1]
+    ), said
+    assert str(caught.value) == (
+        f"1 of 1 array tasks failed (listed above; their logs are under {tmp_path / 'cache' / '.slurm'}): "
+        "fix the cause, then rerun the same command to run what is left"
     )

@@ -255,6 +255,8 @@ def test_ray_not_installed_is_one_line(dataset, tmp_path, monkeypatch):
             "dtu/scan1",
             "--data-root",
             str(dataset["data"]),
+            "--weights",
+            str(dataset["weights"]["depth-anything-v2"]),
             "--cache-dir",
             str(tmp_path),
             "--executor",
@@ -418,4 +420,124 @@ def test_consistency_over_units_needs_a_local_cache(dataset):
     assert result.output.splitlines()[-1] == (
         "Error: --confidence consistency: the consistency confidence is derived into a local "
         "--cache-dir only; bake into a local folder, or drop the option"
+    )
+
+
+def _run_args(dataset, tmp_path, *more):
+    return [
+        "run",
+        "--model",
+        "depth-anything-v2",
+        "--scene",
+        "dtu/*",
+        "--data-root",
+        str(dataset["data"]),
+        "--cache-dir",
+        str(tmp_path / "cache"),
+        "--weights",
+        str(dataset["weights"]["depth-anything-v2"]),
+        *more,
+    ]
+
+
+def test_an_empty_shard_is_refused_not_the_whole_bake(dataset, tmp_path):
+    """A job script whose shard variable is empty passes --shard ''."""
+    result = CliRunner().invoke(main, _run_args(dataset, tmp_path, "--shard", ""))
+    assert result.exit_code == 2
+    assert result.output.splitlines()[-1] == "Error: --shard: expected K/N such as 3/16, got ''"
+    assert not (tmp_path / "cache").exists()
+
+
+def test_shard_with_the_slurm_executor_is_refused(dataset, tmp_path):
+    result = CliRunner().invoke(
+        main, _run_args(dataset, tmp_path, "--executor", "slurm", "--shard", "1/2")
+    )
+    assert result.exit_code == 2
+    assert result.output.splitlines()[-1] == (
+        "Error: --shard applies to the local and Ray executors: --executor slurm runs every "
+        "shard as an array task (--shards N); drop --shard"
+    )
+
+
+def test_weights_are_checked_once_before_any_worker(dataset, tmp_path):
+    """Before Ray starts: a worker's failure was a 235-line traceback."""
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"garbage\n")
+    args = _run_args(dataset, tmp_path, "--executor", "ray")
+    args[args.index("--weights") + 1] = str(garbage)
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2, result.output
+    line = result.output.splitlines()[-1]
+    assert line.startswith(f"Error: {garbage} is not an ONNX model: ")
+    assert line.endswith("; pass the .onnx file with --weights")
+    for model in (["--model", "vggt"],):  # the window planner reads the graph: same line
+        plan = CliRunner().invoke(
+            main,
+            [
+                "plan",
+                *model,
+                "--scene",
+                "dtu/scan1",
+                "--data-root",
+                str(dataset["data"]),
+                "--weights",
+                str(garbage),
+            ],
+        )
+        assert plan.exit_code == 2, plan.output
+        assert plan.output.splitlines()[-1].startswith(f"Error: {garbage} is not an ONNX model: ")
+
+
+def test_sigterm_in_a_bake_over_units_is_143(dataset, tmp_path, monkeypatch):
+    from priorbake.cli import scaleout
+    from priorbake.errors import Terminated
+
+    def terminated(*args, **kwargs):
+        raise Terminated
+
+    monkeypatch.setattr(scaleout, "_execute", terminated)
+    result = CliRunner().invoke(main, _run_args(dataset, tmp_path))
+    assert result.exit_code == 143
+    assert result.output.splitlines()[-1] == (
+        "Error: terminated (SIGTERM); the units written so far are kept: rerun the same command "
+        "to resume"
+    )
+
+
+def test_a_store_whose_bake_was_not_finished_is_not_complete(dataset, tmp_path):
+    """Every view done, the finishing step not run (a driver stopped after the last unit)."""
+    from priorbake.distributed.local import run_local
+    from priorbake.distributed.plan import BakeRequest, plan_bake
+
+    req = BakeRequest(
+        "depth-anything-v2",
+        SCENES[:1],
+        str(tmp_path / "cache"),
+        str(dataset["data"]),
+        str(dataset["weights"]["depth-anything-v2"]),
+    )
+    run_local(req, plan_bake(req))
+    store = tmp_path / "cache" / f"{SCENES[0]}.zarr"
+    result = CliRunner().invoke(main, ["status", str(store), "--prior", "depth-anything-v2"])
+    assert result.exit_code == 1
+    assert result.output.splitlines() == [
+        "depth-anything-v2: 6/6 views done, partial",
+        f"  every view is done but the bake was not finished: `priorbake status {store} --prior "
+        "depth-anything-v2 --finish`",
+    ]
+    table = CliRunner().invoke(main, ["status", "--cache-dir", str(tmp_path / "cache")])
+    assert table.exit_code == 1
+    finished = CliRunner().invoke(
+        main, ["status", str(store), "--prior", "depth-anything-v2", "--finish"]
+    )
+    assert finished.exit_code == 0
+    assert finished.output.splitlines() == ["depth-anything-v2: 6/6 views done, complete"]
+
+
+def test_status_of_a_cache_dir_that_is_not_there_is_one_line(tmp_path):
+    result = CliRunner().invoke(main, ["status", "--cache-dir", str(tmp_path / "nowhere")])
+    assert result.exit_code == 2
+    assert result.output.splitlines()[-1] == (
+        f"Error: --cache-dir {tmp_path / 'nowhere'}: no such folder; pass the folder "
+        "`priorbake run` baked into"
     )

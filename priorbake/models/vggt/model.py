@@ -332,9 +332,10 @@ class VGGTModel(PriorModel[VggtPass]):
             raise InputError(f"--context must be a whole number >= 0, got {context!r}")
         frames = None
         if weights is not None and Path(weights).is_file():
-            import onnx
+            from priorbake.models.onnx import _load_proto
 
-            graph = onnx.load(str(weights), load_external_data=False).graph
+            # The graph without its weights; a file that is not ONNX is one line, as in load.
+            graph = _load_proto(Path(weights)).graph
             inputs = [i for i in graph.input if i.name == _INPUT.names[0]] or list(graph.input)[:1]
             if inputs:
                 dims = inputs[0].type.tensor_type.shape.dim
