@@ -241,10 +241,16 @@ class SharedStore:
             problem = (
                 f"its {len(info.names)} views are not this scene's {len(self.scene.views)} views"
             )
-        elif stored["images_digest"] != self.scene.images_digest():
-            problem = "the images changed since it was written"
         elif float(stored["scale"]) != self.scale:
             problem = f"it stores maps at --scale {stored['scale']}, not {self.scale}"
+        elif stored["images_digest"] != self.scene.images_digest():
+            # Units cannot tell which views' images changed (each prior's per-view digests
+            # are compared by a serial bake, under the store's lock), so they leave it to one.
+            raise InputError(
+                f"{self.location}: the images changed since it was written; bake this scene "
+                f"serially once (`priorbake run --scene {self.scene.id} ...` without --shard or "
+                f"--executor), which bakes again the views whose images changed, then rerun"
+            )
         if problem is not None:
             raise InputError(
                 f"{self.location}: {problem}; rebake it serially with --force, or use another --cache-dir"

@@ -189,6 +189,8 @@ class CacheWriter:
         self.group: Any = None
         self.root_attrs: dict = {}
         self._writing = False
+        #: The images digest to record when the image files changed in place (see _same_image_set).
+        self._images_digest: str | None = None
 
     @classmethod
     def open_existing(cls, path: str | Path) -> CacheWriter:
@@ -308,6 +310,8 @@ class CacheWriter:
         attrs["updated"] = now_utc()
         # Digests a store written before they were recorded gains now.
         attrs["scene"] = {**self.extra_scene_attrs, **attrs["scene"]}
+        if self._images_digest is not None:
+            attrs["scene"]["images_digest"] = self._images_digest
         self.root_attrs = write_attrs("root", self.group, attrs, self.path)
         self._writing = True
 
@@ -323,7 +327,7 @@ class CacheWriter:
                 f"it stores maps at --scale {stored['scale']}, not {self.scale}, and the cameras "
                 f"of every prior in it are at that scale"
             )
-        elif stored["images_digest"] != mine["images_digest"]:
+        elif stored["images_digest"] != mine["images_digest"] and not self._same_image_set():
             problem = "the images changed since it was written"
         else:
             for key, what in (
@@ -345,6 +349,18 @@ class CacheWriter:
             f"replaced {self.path} ({problem}; dropped: {', '.join(priors) or 'none'})"
         )
         self._create(replace=True)
+
+    def _same_image_set(self) -> bool:
+        """The same views at the same image sizes, whose files changed in place (a truncated
+        image fixed, a re-encoded one): each prior's ``state/image_sha256`` finds those
+        views and the bake does them again, so the store is not refused, and its
+        ``images_digest`` is brought up to date when this run first writes."""
+        stored = np.asarray(self.group["cameras/sizes"][...])
+        mine = np.array([v.size for v in self._scene.views], dtype=stored.dtype)
+        if stored.shape != mine.shape or not np.array_equal(stored, mine):
+            return False
+        self._images_digest = self._scene_attrs()["images_digest"]
+        return True
 
     @property
     def names(self) -> list[str]:

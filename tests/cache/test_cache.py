@@ -171,10 +171,13 @@ def test_other_options_refused(tmp_path, scene):
         cw.prior("p", other, has_confidence=True)
 
 
-def test_changed_images_refused(tmp_path, scene):
+def test_images_of_another_size_are_refused(tmp_path, scene):
+    import dataclasses
+
     path = tmp_path / "c.zarr"
     write_all(path, scene)
-    (scene.root / "0001.png").write_bytes(b"changed image, another size")
+    view = scene.views[1]
+    scene.views[1] = dataclasses.replace(view, size=(view.size[0] + 2, view.size[1]))
     with pytest.raises(InputError) as err, CacheWriter(path, scene):
         pass
     assert str(err.value) == (
@@ -182,6 +185,20 @@ def test_changed_images_refused(tmp_path, scene):
         "or pass another --cache-dir"
     )
     assert not (path / LOCK_NAME).exists()
+
+
+def test_image_files_changed_in_place_are_not_refused(tmp_path, scene):
+    """The same views at the same sizes whose files changed (a truncated image restored):
+    each prior's per-view digests find those views; the store is kept, its digest updated."""
+    path = tmp_path / "c.zarr"
+    write_all(path, scene)
+    before = open_cache(path).scene["images_digest"]
+    (scene.root / "0001.png").write_bytes(b"changed image, another number of bytes")
+    with CacheWriter(path, scene) as cw:
+        assert cw.prior("p", ATTRS, has_confidence=True).done.all()
+        cw.begin_write()
+    after = open_cache(path).scene["images_digest"]
+    assert after != before and after == scene.images_digest()
 
 
 def _set_version(path: Path, version: str) -> None:

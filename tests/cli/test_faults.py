@@ -17,6 +17,7 @@ from click.testing import CliRunner
 
 import priorbake
 from priorbake.cli import main
+from priorbake.scene import load_scene
 from tests.support.onnx_builders import conv_standin, da2_model
 from tests.support.paths import REPO
 from tests.support.scenes import write_colmap_scene
@@ -240,3 +241,27 @@ def test_a_signal_after_the_command_is_done_keeps_its_exit_code(tmp_path, sig):
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr, proc.stderr
     assert "depth-anything-v2" in proc.stdout
+
+
+def test_a_truncated_image_fixed_then_rerun_bakes_that_view(project):
+    """The failure says "fix the cause and rerun": the rerun must then not be refused,
+    though the fixed file has another size (the scene's images digest counts bytes)."""
+    info, root = project
+    path = info.image_dir / info.names[2]
+    good = path.read_bytes()
+    path.write_bytes(good[:300])
+    failed = run(*RUN)
+    assert failed.exit_code == 1, failed.output
+    assert last_line(failed) == (
+        "Error: 1 of 4 views failed (listed above; the others are written): fix the cause and "
+        "rerun to retry them"
+    )
+    path.write_bytes(good)
+    again = run(*RUN)
+    assert again.exit_code == 0, again.output
+    prior = priorbake.open_cache(STORE).prior("depth-anything-v2")
+    assert prior.done.all() and prior.attrs["status"] == "complete"
+    assert (
+        priorbake.open_cache(STORE).scene["images_digest"]
+        == load_scene(root / "data" / "dtu" / "scan1").images_digest()
+    )

@@ -541,3 +541,35 @@ def test_status_of_a_cache_dir_that_is_not_there_is_one_line(tmp_path):
         f"Error: --cache-dir {tmp_path / 'nowhere'}: no such folder; pass the folder "
         "`priorbake run` baked into"
     )
+
+
+def test_units_say_why_a_store_is_not_theirs(dataset, tmp_path):
+    """A changed --scale is named as such (it was reported as changed images); changed image
+    files are left to one serial bake, which finds the views whose images changed."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(dataset["data"] / SCENES[0], data / SCENES[0])
+    args = _run_args(dataset, tmp_path, "--shard", "1/1")
+    args[args.index("dtu/*")] = SCENES[0]
+    args[args.index("--data-root") + 1] = str(data)
+    assert CliRunner().invoke(main, args).exit_code == 0
+    store = tmp_path / "cache" / f"{SCENES[0]}.zarr"
+    scaled = CliRunner().invoke(main, [*args, "--scale", "0.8"])
+    assert scaled.exit_code == 2
+    assert scaled.output.splitlines()[-1] == (
+        f"Error: {store}: it stores maps at --scale 1.0, not 0.8; rebake it serially with "
+        "--force, or use another --cache-dir"
+    )
+    image = next((data / SCENES[0] / "images").iterdir())
+    image.write_bytes(image.read_bytes() + b"\0")  # the same pixels, another file size
+    changed = CliRunner().invoke(main, args)
+    assert changed.exit_code == 2
+    assert changed.output.splitlines()[-1] == (
+        f"Error: {store}: the images changed since it was written; bake this scene serially "
+        f"once (`priorbake run --scene {SCENES[0]} ...` without --shard or --executor), which "
+        "bakes again the views whose images changed, then rerun"
+    )
+    serial = [a for a in args if a not in ("--shard", "1/1")]
+    assert CliRunner().invoke(main, serial).exit_code == 0
+    assert CliRunner().invoke(main, args).exit_code == 0
