@@ -227,6 +227,12 @@ def validate_prior(cache: Cache, prior: Prior) -> tuple[list[str], list[str]]:
         problems.append(
             f"{prior.name}: {int((~done).sum())} of {n} views not done (rerun `priorbake run` to finish)"
         )
+    elif prior.attrs.get("status") != "complete":
+        # Every unit ended but the bake's finishing step (summary attributes, windows) did not run.
+        problems.append(
+            f"{prior.name}: every view is done but the bake was not finished (status "
+            f"{prior.attrs.get('status')!r}): `priorbake status {cache.path} --prior {prior.name} --finish`"
+        )
     depth_attrs = prior.attrs["depth"]
     aligned = depth_attrs["units"] == "scene"
     needs_alignment = depth_attrs["kind"] not in ("scene", "none")

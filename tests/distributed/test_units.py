@@ -527,6 +527,13 @@ def test_a_store_whose_bake_was_not_finished_is_not_complete(dataset, tmp_path):
     ]
     table = CliRunner().invoke(main, ["status", "--cache-dir", str(tmp_path / "cache")])
     assert table.exit_code == 1
+    checked = CliRunner().invoke(main, ["inspect", str(store), "--validate"])
+    assert checked.exit_code == 1, checked.output
+    assert (
+        f"problem: depth-anything-v2: every view is done but the bake was not finished (status "
+        f"'partial'): "
+        f"`priorbake status {store} --prior depth-anything-v2 --finish`"
+    ) in checked.output.splitlines(), checked.output
     finished = CliRunner().invoke(
         main, ["status", str(store), "--prior", "depth-anything-v2", "--finish"]
     )
