@@ -180,7 +180,12 @@ class UnitRunner:
         result = UnitResult(unit.key, unit.store, unit.prior)
         with store.unit_lock(unit.prior, unit.key):
             done = prior.done
-            if all(done[i] for i in unit.write) and store.has_record(unit.prior, unit.key):
+            # A record says this unit ended; a finished group (a serial bake's) says every
+            # unit's views were written and summarised, though no unit ran.
+            finished = prior.group.attrs.get("priorbake_prior", {}).get("status") == "complete"
+            if all(done[i] for i in unit.write) and (
+                finished or store.has_record(unit.prior, unit.key)
+            ):
                 result.skipped = len(unit.write)
                 result.seconds = time.perf_counter() - started
                 return result

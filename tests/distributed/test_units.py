@@ -580,3 +580,17 @@ def test_units_say_why_a_store_is_not_theirs(dataset, tmp_path):
     serial = [a for a in args if a not in ("--shard", "1/1")]
     assert CliRunner().invoke(main, serial).exit_code == 0
     assert CliRunner().invoke(main, args).exit_code == 0
+
+
+def test_units_over_a_store_a_serial_bake_completed_write_nothing(dataset, tmp_path):
+    """A serial bake writes no unit records; its complete store is not baked again."""
+    args = _run_args(dataset, tmp_path)
+    args[args.index("dtu/*")] = SCENES[0]
+    assert CliRunner().invoke(main, args).exit_code == 0  # serial
+    store = tmp_path / "cache" / f"{SCENES[0]}.zarr"
+    before = {p: p.stat().st_mtime_ns for p in (store / "priors").rglob("c/*/*/*") if p.is_file()}
+    sharded = CliRunner().invoke(main, [*args, "--shard", "1/1"])
+    assert sharded.exit_code == 0, sharded.output
+    assert "0 views written, 6 already done, 0 failed" in sharded.output
+    after = {p: p.stat().st_mtime_ns for p in (store / "priors").rglob("c/*/*/*") if p.is_file()}
+    assert after == before and before
