@@ -115,17 +115,22 @@ def expand_scenes(
     Returns:
         Scene specs for :func:`load_scene`, in the order named.
     """
-    wanted = list(specs)
+    # (spec, where it was named): the --scenes file's line, for the error that names it.
+    wanted: list[tuple[str, str | None]] = [(s, None) for s in specs]
     if scenes_file is not None:
         path = Path(scenes_file)
         try:
             lines = path.read_text().splitlines()
         except OSError as exc:
             raise InputError(f"--scenes {path}: cannot read it ({exc.strerror or exc})") from None
-        wanted += [line.split("#", 1)[0].strip() for line in lines]
+        wanted += [
+            (line.split("#", 1)[0].strip(), f"--scenes {path} line {n}")
+            for n, line in enumerate(lines, start=1)
+        ]
     root, origin = default_data_root(data_root)
     found: list[str] = []
-    for spec in (s.strip() for s in wanted):
+    folders: set[Path] = set()
+    for spec, where in ((s.strip(), w) for s, w in wanted):
         if not spec:
             continue
         if any(c in spec for c in "*?["):
@@ -143,12 +148,20 @@ def expand_scenes(
                 raise InputError(
                     f"--scene {spec!r}: no scene folder matches under {root} (data root from {origin})"
                 )
-            found += matches
         else:
-            found.append(spec)
+            matches = [spec]
+        for match in matches:
+            try:
+                folder = resolve_scene(match, data_root)[0]
+            except InputError as exc:
+                raise InputError(f"{where}: {exc}" if where else str(exc)) from None
+            # One scene named twice (dtu/scan1 and its folder's path) is baked once.
+            if folder not in folders:
+                folders.add(folder)
+                found.append(match)
     if not found:
         raise InputError("no scene named: pass --scene dataset/name (repeatable) or --scenes FILE")
-    return list(dict.fromkeys(found))
+    return found
 
 
 def load_scene(

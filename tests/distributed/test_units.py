@@ -109,6 +109,17 @@ def test_scene_selection(dataset, tmp_path):
         expand_scenes(["tnt/*"], None, data)
     with pytest.raises(InputError, match="--scenes .*missing.txt: cannot read it"):
         expand_scenes([], tmp_path / "missing.txt", data)
+    # One scene in two spellings is one scene.
+    assert expand_scenes(["dtu/scan1", str(data / "dtu" / "scan1")], None, data) == ["dtu/scan1"]
+    typo = tmp_path / "typo.txt"
+    typo.write_text("dtu/scan1\ndtu/scna2\n")
+    with pytest.raises(InputError) as caught:
+        expand_scenes([], typo, data)
+    assert str(caught.value) == (
+        f"--scenes {typo} line 2: scene 'dtu/scna2' not found (tried {data / 'dtu' / 'scna2'}, "
+        f"dtu/scna2; data root from --data-root); pass --data-root or set PRIORBAKE_DATA to the "
+        "folder holding <dataset>/<scene>"
+    )
 
 
 @pytest.mark.parametrize("model", ["depth-anything-v2", "vggt"])
