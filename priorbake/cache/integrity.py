@@ -11,6 +11,7 @@ from __future__ import annotations
 import google_crc32c
 import numpy as np
 
+from priorbake.cache.layout import array_keys
 from priorbake.cache.store import ChunkReader, DamagedChunkError, read_flags, scalar_damage
 
 __all__ = ["camera_problems", "complete_done_views", "damaged_views"]
@@ -63,9 +64,7 @@ def damaged_views(
     done = read_flags(group["done"], names, damaged)
     written = np.flatnonzero(done)
     maps = [
-        (ChunkReader(group[k], names), complete_views)
-        for k in sorted(group.array_keys())
-        if k != "done"
+        (ChunkReader(group[k], names), complete_views) for k in array_keys(group) if k != "done"
     ]
     # A state array may be added after some views were written: a missing
     # chunk there is "not recorded", and only chunks that exist are checked.
@@ -104,7 +103,7 @@ def complete_done_views(group) -> int:
 
     done = read_flags(group["done"])
     written = 0
-    for key in sorted(group.array_keys()):
+    for key in array_keys(group):
         if key == "done":
             continue
         writer = ChunkWriter(group[key])

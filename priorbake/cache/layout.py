@@ -5,9 +5,13 @@ Versions, their readers and migrations are in :mod:`priorbake.cache.versions`.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
-__all__ = ["ARRAY_DTYPES", "store_path"]
+__all__ = ["ARRAY_DTYPES", "UNITS_DIR", "array_keys", "store_path"]
+
+#: The folder of a prior group that holds the work units' records and locks (not zarr).
+UNITS_DIR = "units"
 
 #: dtype of each per-view array of a prior group.
 ARRAY_DTYPES = {
@@ -35,3 +39,13 @@ def store_path(cache_dir: str | Path, scene_id: str, split: str | None = None) -
     if split and split != "train":
         name = f"{name}_{split}"
     return Path(cache_dir) / dataset / f"{name}.zarr"
+
+
+def array_keys(group) -> list[str]:
+    """The sorted names of a zarr group's arrays, without zarr's warning about a prior
+    group's ``units/`` folder of records (plain JSON beside the arrays, by design)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings(
+            "ignore", message=f"Object at {UNITS_DIR} is not recognized", category=UserWarning
+        )
+        return sorted(group.array_keys())

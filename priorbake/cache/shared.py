@@ -43,6 +43,7 @@ from priorbake.cache.groups import (
     scene_attrs,
     write_attrs,
 )
+from priorbake.cache.layout import UNITS_DIR
 from priorbake.cache.lock import StoreLock
 from priorbake.cache.prior_writer import PriorWriter
 from priorbake.cache.store import consolidate, create_array, open_group, read_flags
@@ -324,7 +325,7 @@ class SharedStore:
         if remote.is_remote(self.location):
             yield
             return
-        folder = Path(self.location) / "priors" / prior / "units"
+        folder = Path(self.location) / "priors" / prior / UNITS_DIR
         lock = StoreLock(folder, f"{_safe(unit)}.lock")
         try:
             lock.acquire()
@@ -344,19 +345,19 @@ class SharedStore:
             lock.release()
 
     def has_record(self, prior: str, unit: str) -> bool:
-        where = remote.join(self.location, "priors", prior, "units", f"{_safe(unit)}.json")
+        where = remote.join(self.location, "priors", prior, UNITS_DIR, f"{_safe(unit)}.json")
         return remote.read_text(where) is not None
 
     def write_record(self, prior: str, unit: str, record: dict) -> None:
         """The unit's own record (no time stamps: a unit run twice writes the same bytes)."""
         text = json.dumps(record, sort_keys=True, indent=1) + "\n"
-        where = remote.join(self.location, "priors", prior, "units", f"{_safe(unit)}.json")
+        where = remote.join(self.location, "priors", prior, UNITS_DIR, f"{_safe(unit)}.json")
         remote.write_text(where, text)
 
 
 def read_unit_records(location: str | Path, prior: str) -> list[dict]:
     """Every unit record of a prior group, sorted by unit key."""
-    folder = remote.join(str(location), "priors", prior, "units")
+    folder = remote.join(str(location), "priors", prior, UNITS_DIR)
     records = []
     for name in remote.list_names(folder, ".json"):
         text = remote.read_text(remote.join(folder, name))

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from priorbake import __version__
+from priorbake.cache.layout import array_keys
 from priorbake.cache.remote import Location
 from priorbake.errors import InputError, VersionError
 from priorbake.resources import conforms, schema
@@ -258,7 +259,7 @@ def _prior_0_to_1(attrs: dict, group) -> dict:
     from priorbake.cache.store import read_flags
 
     complete_done_views(group)
-    arrays = sorted(group.array_keys())
+    arrays = array_keys(group)
     done = read_flags(group["done"]) if "done" in arrays else None
     attrs.setdefault("arrays", arrays)
     attrs.setdefault("failed", {})

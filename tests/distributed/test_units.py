@@ -540,6 +540,13 @@ def test_a_store_whose_bake_was_not_finished_is_not_complete(dataset, tmp_path):
     assert table.exit_code == 1
     checked = CliRunner().invoke(main, ["inspect", str(store), "--validate"])
     assert checked.exit_code == 1, checked.output
+    import warnings
+
+    from priorbake.report.inspection import inspect_cache
+
+    with warnings.catch_warnings():  # zarr warned of the units/ folder of records
+        warnings.simplefilter("error")
+        assert len(inspect_cache(store, validate=True)["problems"]) == 1
     assert (
         f"problem: depth-anything-v2: every view is done but the bake was not finished (status "
         f"'partial'): "
