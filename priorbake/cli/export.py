@@ -2,11 +2,27 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import click
 
-from priorbake.cli.common import EXPORT_FAILURE, out, user_errors
+from priorbake.cli.common import EXPORT_FAILURE, Interrupted, interrupted, out, user_errors
 
 FORMAT_NAMES = ["cmgs", "nerfstudio", "npy", "ply"]
+
+
+@contextmanager
+def _stopped() -> Iterator[None]:
+    """Ctrl-C or SIGTERM: an export renames its files in last, so nothing was changed."""
+    try:
+        yield
+    except KeyboardInterrupt as exc:
+        code = interrupted(exc).exit_code
+        what = "terminated (SIGTERM)" if code == 143 else "interrupted"
+        raise Interrupted(
+            f"{what}; nothing in the folder was changed: rerun the same command", code
+        ) from None
 
 
 @click.command()
@@ -65,7 +81,7 @@ def export(
     """Write a cached prior in the layout another trainer reads."""
     from priorbake.export.registry import export_cache
 
-    with user_errors(EXPORT_FAILURE):
+    with user_errors(EXPORT_FAILURE), _stopped():
         result = export_cache(
             cache_path,
             prior_name,

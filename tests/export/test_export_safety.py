@@ -101,6 +101,9 @@ def test_an_interrupted_export_writes_nothing_and_its_rerun_is_not_refused(
     monkeypatch.setattr("priorbake.export.nerfstudio.write_bytes", stopped)
     stop = run("export", cache, "--prior", "vggt", "--format", "nerfstudio", "--out", out)
     assert stop.exit_code == 130
+    assert stop.output.splitlines()[-1] == (
+        "Error: interrupted; nothing in the folder was changed: rerun the same command"
+    )
     assert snapshot(out) == {"mine.txt": b"the user's own file"}
     monkeypatch.setattr("priorbake.export.common.write_bytes", real)
     monkeypatch.setattr("priorbake.export.nerfstudio.write_bytes", real)
