@@ -10,6 +10,7 @@ as it was, so rerunning the same command is never refused by its own files.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -284,6 +285,8 @@ def run_plan(plan: Plan, overwrite: bool, stale: Iterable[Path] = ()) -> list[Pa
     staging = Path(os.path.commonpath([p.parent for p in paths])) / STAGING_DIR
     if staging.exists():
         shutil.rmtree(staging)  # what an export killed part way left
+    made = [d for d in (staging.parent, *staging.parent.parents) if not d.exists()]
+    finished = False
     try:
         for path, make in plan:
             hidden = staging / path.relative_to(staging.parent)
@@ -299,6 +302,11 @@ def run_plan(plan: Plan, overwrite: bool, stale: Iterable[Path] = ()) -> list[Pa
             os.replace(staging / path.relative_to(staging.parent), path)
         for path in stale:
             path.unlink()
+        finished = True
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+        if not finished:  # the folders this export made, if it left nothing in them
+            for folder in made:
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
     return [path for path, _ in plan]

@@ -137,7 +137,7 @@ def test_a_file_size_limit_is_one_line_for_torch_s_writer_too(colmap, tmp_path):
             f": {os.strerror(errno.EFBIG)}; the file grew past the size this process may write "
             "(ulimit -f) (nothing in the folder was changed)"
         ), line
-        assert not out.exists() or snapshot(out) == {}
+        assert not out.exists()  # the folder it made is gone with what it wrote
 
 
 def test_a_read_only_destination_names_out():
