@@ -138,7 +138,12 @@ def _leaf_differences(old, new, prefix: str) -> list[str]:
         for key in sorted(set(old) | set(new), key=str):
             out += _leaf_differences(old.get(key), new.get(key), f"{prefix}.{key}")
         return out
-    return [] if old == new else [f"{prefix} {old!r} in the cache, {new!r} now"]
+    return [] if old == new else [f"{prefix} {_shown(old)} in the cache, {_shown(new)} now"]
+
+
+def _shown(value) -> str:
+    # 12 significant digits: a derived 0.15000000000000002 reads as the 0.15 it came from.
+    return f"{value:.12g}" if isinstance(value, float) else repr(value)
 
 
 def _describe_difference(old: dict, new: dict, keys: list[str]) -> str:
@@ -380,8 +385,11 @@ class CacheWriter:
         has_depth: bool = True,
         has_confidence: bool = False,
         force: bool = False,
+        name_option: str = "--name",
     ) -> PriorWriter:
         """Create the prior group ``name``, or reopen it to resume.
+
+        ``name_option``: the command's option that names the group, for the refusal.
 
         ``attrs`` is the model's provenance plus ``kind``, ``depth``, ``normal``
         and ``confidence`` sections. Reopening a group written with other
@@ -406,7 +414,7 @@ class CacheWriter:
                 detail = _describe_difference(existing, attrs, differs)
                 raise InputError(
                     f"{self.path}: prior '{name}' was written with other {', '.join(differs)} "
-                    f"({detail}); pass --force to rebake it, or --name to keep both"
+                    f"({detail}); pass --force to rebake it, or {name_option} to keep both"
                 )
             self.notes.append(
                 f"rebaking prior '{name}' from scratch (--force; {', '.join(differs)} changed)"

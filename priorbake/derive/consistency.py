@@ -122,6 +122,36 @@ def _open(cache: Cache | str | Path) -> Cache:
     return priorbake.open_cache(cache) if isinstance(cache, str | Path) else cache
 
 
+def _inputs(cache: Cache, prior: str, depth_prior: str | None, use_normals: bool):
+    """(source, geometry prior, (N,) views done in both), or InputError for inputs that
+    cannot be scored: checked before anything is written."""
+    source = cache.prior(prior)
+    geometry_prior = cache.prior(depth_prior) if depth_prior else source
+    if "depth" not in geometry_prior.arrays:
+        raise InputError(
+            f"{cache.path}: prior '{geometry_prior.name}' has no depth to project; "
+            "pass --depth-prior with a prior that has aligned depth (the cache has: "
+            f"{', '.join(cache.priors)})"
+        )
+    aligned = (geometry_prior.attrs.get("depth") or {}).get("aligned", "none")
+    if aligned == "none":
+        raise InputError(
+            f"{cache.path}: prior '{geometry_prior.name}' depth is not aligned to scene units, so "
+            "views "
+            f"cannot be compared; rebake it on a scene with sparse points or poses"
+        )
+    if use_normals and "normal" not in source.arrays:
+        raise InputError(f"{cache.path}: prior '{prior}' has no normals; drop --use-normals")
+    done = np.asarray(source.done, dtype=bool) & np.asarray(geometry_prior.done, dtype=bool)
+    done_idx = np.flatnonzero(done)
+    if len(done_idx) < 2:
+        raise InputError(
+            f"{cache.path}: prior '{prior}' has {len(done_idx)} finished views; consistency needs "
+            "2 or more"
+        )
+    return source, geometry_prior, done
+
+
 def iter_consistency(
     cache: Cache | str | Path,
     prior: str,
@@ -153,30 +183,8 @@ def iter_consistency(
     """
     _interp_flag(interpolation)
     cache = _open(cache)
-    source = cache.prior(prior)
-    geometry_prior = cache.prior(depth_prior) if depth_prior else source
-    if "depth" not in geometry_prior.arrays:
-        raise InputError(
-            f"{cache.path}: prior '{geometry_prior.name}' has no depth to project; "
-            "pass --depth-prior with a prior that has aligned depth (the cache has: "
-            f"{', '.join(cache.priors)})"
-        )
-    aligned = (geometry_prior.attrs.get("depth") or {}).get("aligned", "none")
-    if aligned == "none":
-        raise InputError(
-            f"{cache.path}: prior '{geometry_prior.name}' depth is not aligned to scene units, so "
-            "views "
-            f"cannot be compared; rebake it on a scene with sparse points or poses"
-        )
-    if use_normals and "normal" not in source.arrays:
-        raise InputError(f"{cache.path}: prior '{prior}' has no normals; drop --use-normals")
-    done = np.asarray(source.done, dtype=bool) & np.asarray(geometry_prior.done, dtype=bool)
+    source, geometry_prior, done = _inputs(cache, prior, depth_prior, use_normals)
     done_idx = np.flatnonzero(done)
-    if len(done_idx) < 2:
-        raise InputError(
-            f"{cache.path}: prior '{prior}' has {len(done_idx)} finished views; consistency needs "
-            "2 or more"
-        )
     local = view_neighbours(cache.cam_from_world[done_idx], neighbours)
     nbr_of = {int(v): done_idx[row] for v, row in zip(done_idx, local, strict=True)}
     capacity = 2 * (local.shape[1] + 1)
@@ -259,6 +267,8 @@ def compute_consistency(
                 f"'{derived_prior_name(prior)}' (the default target) instead"
             )
     attrs = _target_attrs(source.attrs, derived)
+    _interp_flag(interpolation)
+    _inputs(cache, prior, depth_prior, use_normals)  # refused before the target group is made
     with CacheWriter.open_existing(cache.path) as cw:
         source_done = np.asarray(source.done, dtype=bool)
         if in_place:
@@ -277,7 +287,12 @@ def compute_consistency(
             kept = np.zeros(len(cache), bool)
         else:
             pw = cw.prior(
-                target, attrs, has_depth="depth" in source.arrays, has_confidence=True, force=force
+                target,
+                attrs,
+                has_depth="depth" in source.arrays,
+                has_confidence=True,
+                force=force,
+                name_option="--target",
             )
             kept = np.zeros(len(cache), bool) if force else np.asarray(pw.done, bool) & source_done
         wanted = [int(i) for i in np.flatnonzero(source_done & ~kept)]

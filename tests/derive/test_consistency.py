@@ -402,3 +402,26 @@ def test_in_place_for_a_group_made_to_hold_a_derived_confidence(tmp_path, ring):
     assert compute_consistency(path, "run", target="run", use_normals=True).written == len(cams)
     with pytest.raises(InputError, match="other occlusion, tau; pass --force"):
         compute_consistency(path, "run", target="run", use_normals=True, tau=0.05)
+
+
+def test_a_refused_consistency_run_writes_nothing(tmp_path, ring):
+    """The refusal came after the target group was made: an empty '+consistency' group then
+    refused the corrected command (other options) and failed inspect --validate."""
+    from click.testing import CliRunner
+
+    from priorbake.cli import main
+
+    cams, depths, _, _ = ring
+    path = make_cache(tmp_path, cams, depths)
+    for bad in (["--depth-prior", "nope"],):
+        args = ["confidence", str(path), "--prior", "mono", *bad]
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 2, result.output
+        assert priorbake.open_cache(path).priors == ["mono"]
+    ok = CliRunner().invoke(main, ["confidence", str(path), "--prior", "mono", "--tau", "0.02"])
+    assert ok.exit_code == 0, ok.output
+    again = CliRunner().invoke(main, ["confidence", str(path), "--prior", "mono", "--tau", "0.05"])
+    assert again.exit_code == 2
+    line = again.output.splitlines()[-1]
+    assert "options.consistency.tau 0.02 in the cache, 0.05 now" in line, line
+    assert line.endswith("pass --force to rebake it, or --target to keep both"), line
