@@ -164,6 +164,34 @@ class Cache:
             return []
         return sorted(self.group["priors"].group_keys())
 
+    def image_path(self, index: int | str, scene_root: str | Path | None = None) -> Path:
+        """The view's image file as the bake recorded it (under ``scene_root`` when the
+        scene folder moved)."""
+        scene = self.scene
+        image_dir = Path(scene.get("image_dir") or scene["source"])
+        if scene_root is not None:
+            try:
+                image_dir = Path(scene_root) / image_dir.relative_to(Path(scene["source"]))
+            except ValueError:
+                image_dir = Path(scene_root)
+        return image_dir / self.names[self.index(index)]
+
+    def image_sizes(self, scene_root: str | Path | None = None) -> np.ndarray:
+        """(N, 2) int32 (width, height) of the images the maps were baked from: ``sizes``
+        unless the bake ran at ``--scale``; then each image file's own size (its header),
+        or, where the file is gone, the stored size over the scale, rounded."""
+        from priorbake.scene.images import read_image_size
+
+        scale = float(self.scene.get("scale") or 1.0)
+        if scale == 1.0:
+            return self.sizes.copy()
+        sizes = np.rint(self.sizes / scale).astype(np.int32)
+        for i in range(len(self)):
+            path = self.image_path(i, scene_root)
+            if path.is_file():
+                sizes[i] = read_image_size(path)
+        return sizes
+
     def prior(self, name: str) -> Prior:
         if name not in self.priors:
             have = ", ".join(self.priors) or "none"

@@ -102,16 +102,24 @@ def pgsr_camera(
     }
 
 
-def pgsr_cameras(cache: Any, resolution_scale: float = 1) -> list[dict[str, Any]]:
+def pgsr_cameras(
+    cache: Any, resolution_scale: float = 1, *, scene_root: Any = None
+) -> list[dict[str, Any]]:
     """Every camera of an open cache (``priorbake.open_cache``) as :func:`pgsr_camera` records.
 
+    The trainer's ``-r`` divides the *image* size, so a cache baked at ``--scale``
+    is taken at its images' sizes (``cache.image_sizes(scene_root)``), with K
+    scaled to them: the maps are then resized to each record's width and height.
     Uses ``cache.names``, ``cache.sizes`` (N, 2), ``cache.K`` (N, 3, 3) and
     ``cache.cam_from_world`` (N, 3, 4).
     """
     sizes = np.asarray(cache.sizes)
+    images = np.asarray(cache.image_sizes(scene_root)) if hasattr(cache, "image_sizes") else sizes
     Ks = np.asarray(cache.K)
     poses = np.asarray(cache.cam_from_world)
-    return [
-        pgsr_camera(Ks[i], poses[i], tuple(sizes[i]), resolution_scale, name=name)
-        for i, name in enumerate(cache.names)
-    ]
+    records = []
+    for i, name in enumerate(cache.names):
+        stored, image = tuple(int(v) for v in sizes[i]), tuple(int(v) for v in images[i])
+        K = Ks[i] if stored == image else scale_intrinsics(Ks[i], stored, image)
+        records.append(pgsr_camera(K, poses[i], image, resolution_scale, name=name))
+    return records

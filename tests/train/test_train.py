@@ -280,3 +280,50 @@ def test_pgsr_cameras_from_a_real_cache(tmp_path):
     np.testing.assert_array_equal(cams[1]["T"], [1.0, 0.0, 2.0])
     assert cams[1]["FoVx"] == pytest.approx(2 * math.atan(1 / 1.8))
     np.testing.assert_allclose(cams[1]["K"][0], [1440.0, 0, 800.0])
+
+
+def test_pgsr_cameras_of_a_bake_at_scale_are_at_the_image_size(tmp_path):
+    """3DGS's -r divides the image size: a cache baked at --scale 0.5 must give the same
+    records as one baked at full size (it gave half the width at -r 1)."""
+    from click.testing import CliRunner
+
+    from priorbake import open_cache
+    from priorbake.cli import main
+    from tests.support.onnx_builders import da2_model
+    from tests.support.scenes import write_colmap_scene
+
+    write_colmap_scene(tmp_path / "data" / "dtu" / "scan1", n_views=3, size=(64, 48))
+    da2_model(tmp_path / "da2.onnx", scale=2.0, offset=0.3)
+    records = {}
+    for scale in ("1", "0.5"):
+        result = CliRunner().invoke(
+            main,
+            [
+                "run",
+                "--model",
+                "depth-anything-v2",
+                "--scene",
+                "dtu/scan1",
+                "--data-root",
+                str(tmp_path / "data"),
+                "--weights",
+                str(tmp_path / "da2.onnx"),
+                "--cache-dir",
+                str(tmp_path / f"cache{scale}"),
+                "--scale",
+                scale,
+            ],
+        )
+        assert result.exit_code == 0, result.output
+        cache = open_cache(tmp_path / f"cache{scale}" / "dtu" / "scan1.zarr")
+        records[scale] = {r: tr.pgsr_cameras(cache, resolution_scale=r) for r in (1, 2)}
+    assert open_cache(tmp_path / "cache0.5" / "dtu" / "scan1.zarr").sizes.tolist()[0] == [32, 24]
+    for r in (1, 2):
+        for full, half in zip(records["1"][r], records["0.5"][r], strict=True):
+            assert (
+                (half["width"], half["height"])
+                == (full["width"], full["height"])
+                == (64 // r, 48 // r)
+            )
+            assert half["FoVx"] == pytest.approx(full["FoVx"], rel=1e-9)
+            np.testing.assert_allclose(half["K"], full["K"], rtol=1e-9)
