@@ -8,7 +8,6 @@ import click
 from rich.markup import escape
 
 from priorbake.cli.common import out, user_errors
-from priorbake.errors import InputError
 
 
 @click.command()
@@ -46,15 +45,7 @@ def inspect(
 
     validate = validate or strict
     with user_errors():
-        report = inspect_cache(cache_path, validate=validate)
-        if priors:
-            missing = [p for p in priors if p not in report["priors"]]
-            if missing:
-                raise InputError(
-                    f"--prior {missing[0]}: not in {cache_path} (it has: "
-                    f"{', '.join(report['priors']) or 'none'})"
-                )
-            report["priors"] = {k: v for k, v in report["priors"].items() if k in priors}
+        report = inspect_cache(cache_path, validate=validate, priors_wanted=priors)
         if preview:
             write_preview(open_cache(cache_path), preview, list(report["priors"]))
     if as_json:

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from priorbake.cache.reader import Cache, Prior, open_cache
+from priorbake.errors import InputError
 from priorbake.geometry.cameras import pixel_rays, separable_rays
 
 __all__ = [
@@ -307,10 +309,22 @@ def validate_prior(cache: Cache, prior: Prior) -> tuple[list[str], list[str]]:
     return problems, warnings
 
 
-def inspect_cache(path: str | Path, *, validate: bool = False) -> dict:
+def inspect_cache(
+    path: str | Path, *, validate: bool = False, priors_wanted: Sequence[str] | None = None
+) -> dict:
     """A cache's scene, views and per-prior statistics (and, with ``validate``,
-    ``problems`` and ``warnings``: see :func:`validate_prior`)."""
+    ``problems`` and ``warnings``: see :func:`validate_prior`).
+
+    ``priors_wanted``: report and validate only these priors (InputError for one the
+    cache does not have).
+    """
     cache = open_cache(path)
+    names = list(cache.priors) if not priors_wanted else list(priors_wanted)
+    missing = [p for p in names if p not in cache.priors]
+    if missing:
+        raise InputError(
+            f"--prior {missing[0]}: not in {path} (it has: {', '.join(cache.priors) or 'none'})"
+        )
     priors: dict[str, dict] = {}
     report: dict[str, Any] = {
         "path": str(cache.path),
@@ -325,7 +339,7 @@ def inspect_cache(path: str | Path, *, validate: bool = False) -> dict:
         "priors": priors,
     }
     problems, warnings = [], []
-    for name in cache.priors:
+    for name in names:
         prior = cache.prior(name)
         if validate:  # first: damaged views then count as not done below
             problems.extend(prior.validate_chunks())

@@ -145,3 +145,28 @@ def test_run_says_why_views_are_not_aligned(scene, tmp_path, monkeypatch):
     assert result.exit_code == 0, result.output
     lines = [line for line in result.output.splitlines() if line.strip().startswith("not aligned")]
     assert len(lines) == 3 and "0000.png: fit rejected: scale -" in lines[0]
+
+
+def test_validate_with_prior_checks_only_that_prior(tmp_path):
+    """`--prior NAME` says "only these priors": problems of the others are not reported."""
+    from click.testing import CliRunner
+
+    from priorbake.cli import main
+    from tests.export.builders import bake, write_scene
+
+    info = write_scene(tmp_path / "s", "colmap", size=(24, 16), n_views=3)
+    cache = bake(tmp_path / "s", tmp_path / "c.zarr", info, views=2)  # every prior 2 of 3
+    every = CliRunner().invoke(main, ["inspect", str(cache), "--validate"])
+    assert every.exit_code == 1
+    assert sum(line.startswith("problem:") for line in every.output.splitlines()) == 3
+    one = CliRunner().invoke(main, ["inspect", str(cache), "--validate", "--prior", "vggt"])
+    assert one.exit_code == 1
+    problems = [line for line in one.output.splitlines() if line.startswith("problem:")]
+    assert problems == ["problem: vggt: 1 of 3 views not done (rerun `priorbake run` to finish)"], (
+        one.output
+    )
+    absent = CliRunner().invoke(main, ["inspect", str(cache), "--prior", "nope"])
+    assert absent.exit_code == 2
+    assert absent.output.splitlines()[-1] == (
+        f"Error: --prior nope: not in {cache} (it has: mono, mono_aligned, vggt)"
+    )
