@@ -14,6 +14,7 @@ from pathlib import Path
 from priorbake.bake.pipeline import BakeSummary, bake
 from priorbake.cache.layout import store_path
 from priorbake.cache.reader import open_cache
+from priorbake.errors import InputError
 from priorbake.evaluate.evaluation import EvalReport, evaluate_cache
 from priorbake.models.registry import load_model
 from priorbake.report.inspection import inspect_cache
@@ -35,7 +36,8 @@ class DemoResult:
     inspection: dict
     evaluation: EvalReport
     preview: Path
-    plot: Path
+    #: None for a prior without confidence (nothing to sparsify by).
+    plot: Path | None
     eval_json: Path
     started: float
 
@@ -58,6 +60,9 @@ def run_demo(
     and ``on_start`` are passed to :func:`priorbake.bake.pipeline.bake`.
     """
     out_path = Path(out_dir)
+    width, height = size
+    if width < 16 or height < 16:
+        raise InputError(f"--size {width}x{height}: the demo's images need 16x16 pixels or more")
     started = time.perf_counter()
     root = generate_scene(out_path / "data" / "demo" / "synthetic", n_views=views, size=size)
     if on_scene is not None:
@@ -69,7 +74,8 @@ def run_demo(
     inspection = inspect_cache(path)
     report = evaluate_cache(path, [summary.prior])
     preview = write_preview(open_cache(path), out_path / "preview.png")
-    plot = plot_sparsification(report, out_path / "sparsification.png")
+    # A monocular prior has no confidence, so no sparsification curve to plot.
+    plot = plot_sparsification(report, out_path / "sparsification.png") if report.curves else None
     eval_json = out_path / "eval.json"
     eval_json.write_text(report.dumps())
     return DemoResult(root, path, summary, inspection, report, preview, plot, eval_json, started)

@@ -75,8 +75,9 @@ def demo(
         print_report(result.inspection)
         print_eval(result.evaluation, per_view=False)
     summary, report = result.summary, result.evaluation
+    curves = result.plot or "none (the prior has no confidence to sparsify by)"
     out.print(
-        f"preview: {result.preview}\nsparsification curves: {result.plot}\neval: {result.eval_json}"
+        f"preview: {result.preview}\nsparsification curves: {curves}\neval: {result.eval_json}"
     )
     if summary.prior == "planesweep":
         out.print("targets (planesweep, demo scene):")

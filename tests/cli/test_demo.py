@@ -33,3 +33,29 @@ def test_demo_bad_size():
         result.output.strip().splitlines()[-1]
         == "Error: --size 'big': expected WIDTHxHEIGHT, e.g. 320x240"
     )
+
+
+def test_demo_too_small_a_size_is_one_line(tmp_path):
+    result = CliRunner().invoke(main, ["demo", "--size", "8x6", "--out", str(tmp_path / "d")])
+    assert result.exit_code == 2, result.output
+    assert result.output.strip().splitlines()[-1] == (
+        "Error: --size 8x6: the demo's images need 16x16 pixels or more"
+    )
+    assert not (tmp_path / "d").exists()
+
+
+def test_demo_with_a_monocular_model_ends_without_curves(tmp_path):
+    """ "Any model `run` takes": one without confidence has no sparsification curve."""
+    from tests.support.onnx_builders import da2_model
+
+    da2_model(tmp_path / "da2.onnx", scale=2.0, offset=0.3)
+    args = ["demo", "--model", "depth-anything-v2", "--weights", str(tmp_path / "da2.onnx")]
+    result = CliRunner().invoke(
+        main, [*args, "--out", str(tmp_path / "d"), "--views", "16", "--size", "64x48"]
+    )
+    assert result.exit_code == 0, result.output
+    assert (
+        "sparsification curves: none (the prior has no confidence to sparsify by)" in result.output
+    )
+    assert (tmp_path / "d" / "eval.json").is_file()
+    assert not (tmp_path / "d" / "sparsification.png").exists()
