@@ -168,3 +168,16 @@ def test_plain_zarr_reader_matches_open_cache(tmp_path):
         np.testing.assert_array_equal(cam_from_world, view.cam_from_world)
     with pytest.raises(ValueError, match="0002.png of prior m is not written yet"):
         read_depth(str(path), "m", "0002.png")
+
+
+@pytest.mark.parametrize(
+    "doc", [*DOCS, REPO / "priorbake" / "models" / "guide.md"], ids=lambda p: p.name
+)
+def test_repository_paths_named_in_docs_exist(doc):
+    """A path such as `priorbake/models/spec/builtin/x.toml` that a doc tells users to copy
+    or read is there (the model guide named a priorbake/specs/ folder that never was)."""
+    named = set(
+        re.findall(r"`((?:priorbake|bench|docs|tests|schemas)/[\w./-]+\.\w+)`", doc.read_text())
+    )
+    missing = sorted(p for p in named if not (REPO / p).exists())
+    assert missing == [], f"{doc.name} names files that do not exist: {missing}"
