@@ -45,9 +45,11 @@ def eval_(
 ) -> None:
     """Measure priors against the scene's ground-truth depth and normals."""
     from priorbake.evaluate.evaluation import evaluate_cache
-    from priorbake.report.plots import plot_sparsification
+    from priorbake.report.plots import check_png_path, plot_sparsification
 
     with user_errors():
+        if plot:
+            check_png_path(plot, "--plot")  # before the evaluation, not after it
         report = evaluate_cache(cache_path, list(priors), scene_root)
         if plot:
             plot_sparsification(report, plot)

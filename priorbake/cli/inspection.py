@@ -45,6 +45,10 @@ def inspect(
 
     validate = validate or strict
     with user_errors():
+        if preview:
+            from priorbake.report.plots import check_png_path
+
+            check_png_path(preview, "--preview")
         report = inspect_cache(cache_path, validate=validate, priors_wanted=priors)
         if preview:
             write_preview(open_cache(cache_path), preview, list(report["priors"]))

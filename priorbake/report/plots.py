@@ -11,7 +11,7 @@ import numpy as np
 from priorbake.errors import InputError
 from priorbake.evaluate.evaluation import EvalReport
 
-__all__ = ["plot_sparsification"]
+__all__ = ["check_png_path", "plot_sparsification"]
 
 _COLOURS = [
     (200, 90, 30),
@@ -21,6 +21,23 @@ _COLOURS = [
     (20, 150, 200),
     (90, 90, 90),
 ]
+
+
+def check_png_path(path: str | Path, option: str) -> Path:
+    """``path`` as a Path, or InputError naming ``option`` when a PNG cannot be written
+    there: an ancestor that is a file, not a folder (mkdir would say "File exists")."""
+    path = Path(path)
+    for folder in path.parents:
+        if folder.exists():
+            if not folder.is_dir():
+                raise InputError(
+                    f"{option} {path}: {folder} is a file, not a folder; pass a .png path in a "
+                    f"writable folder"
+                )
+            break
+    if path.is_dir():
+        raise InputError(f"{option} {path}: is a folder; pass a .png file path")
+    return path
 
 
 def plot_sparsification(
@@ -36,7 +53,7 @@ def plot_sparsification(
     Returns:
         ``path``.
     """
-    path = Path(path)
+    path = check_png_path(path, "--plot")
     if not report.curves:
         raise InputError(
             f"{path}: none of the priors {', '.join(report.priors)} has a confidence to plot"
@@ -120,5 +137,7 @@ def plot_sparsification(
     )
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), img):
-        raise InputError(f"{path}: cannot write the plot; check the folder")
+        raise InputError(
+            f"--plot {path}: cannot write the image (use a .png path in a writable folder)"
+        )
     return path

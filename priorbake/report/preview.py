@@ -279,8 +279,10 @@ def contact_sheet(
 def write_preview(
     cache: Cache, path: str | Path, priors: list[str] | None = None, views: int = 4
 ) -> Path:
+    from priorbake.report.plots import check_png_path
+
+    path = check_png_path(path, "--preview")
     sheet = contact_sheet(cache, priors if priors is not None else cache.priors, views=views)
-    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), sheet):
         raise InputError(

@@ -170,3 +170,27 @@ def test_validate_with_prior_checks_only_that_prior(tmp_path):
     assert absent.output.splitlines()[-1] == (
         f"Error: --prior nope: not in {cache} (it has: mono, mono_aligned, vggt)"
     )
+
+
+def test_an_image_path_under_a_file_names_its_option(tmp_path):
+    """It said '<file>: File exists; ... rerun the same command to resume', naming neither
+    option; eval said it after the whole evaluation."""
+    from click.testing import CliRunner
+
+    from priorbake.cli import main
+    from tests.export.builders import bake, write_scene
+
+    info = write_scene(tmp_path / "s", "colmap", size=(24, 16), n_views=3)
+    cache = bake(tmp_path / "s", tmp_path / "c.zarr", info)
+    blocker = tmp_path / "eval.json"
+    blocker.write_text("{}")
+    for option, command in (("--preview", "inspect"), ("--plot", "eval")):
+        args = [command, str(cache), option, str(blocker / "x.png")]
+        if command == "eval":
+            args += ["--prior", "vggt"]
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 2, result.output
+        assert result.output.splitlines() == [
+            f"Error: {option} {blocker / 'x.png'}: {blocker} is a file, not a folder; pass a .png "
+            "path in a writable folder"
+        ]
