@@ -176,7 +176,8 @@ def load_scene(
     Args:
         spec: ``"dataset/name"`` or a folder (see :func:`resolve_scene`).
         data_root: overrides ``$PRIORBAKE_DATA`` and ``./data``.
-        split: Blender split (``train``, ``test``, ``val``); ignored by other layouts.
+        split: Blender split (``train``, ``test``, ``val``); another layout refuses any but
+            ``train`` (its only one).
         undistort: undistort a distorted COLMAP model into ``<scene>/priorbake_undistorted``
             (reused when present) instead of refusing it.
     Returns:
@@ -185,6 +186,17 @@ def load_scene(
     root, scene_id = resolve_scene(spec, data_root)
     dataset = scene_id.split("/")[0] if "/" in scene_id else None
     layout = detect_layout(root, dataset)
+    # Options a layout would ignore are refused: a "test" bake of a COLMAP scene would
+    # silently be its only split, under the train store's name.
+    if layout != "blender" and split not in (None, "train"):
+        raise InputError(
+            f"--split {split}: applies to Blender scenes, and {root} is {layout}; drop it"
+        )
+    if undistort and layout in ("blender", "dtu-idr"):
+        raise InputError(
+            f"--undistort applies to COLMAP scenes, and {root} is {layout} (its cameras have no "
+            "distortion); drop it"
+        )
     if layout == "blender":
         return load_blender(root, scene_id=scene_id, split=split)
     if layout == "dtu-idr":

@@ -53,3 +53,28 @@ def test_masks_are_found_by_name_or_number(tmp_path):
     assert find_mask(mask_dir, "000007.jpg") == mask_dir / "007.png"
     assert _view(tmp_path, "000007.jpg", mask_dir).mask_path == mask_dir / "007.png"
     assert find_mask(mask_dir, "other.png") is None
+
+
+def test_options_a_layout_would_ignore_are_refused(tmp_path):
+    """`run --split test` on a COLMAP scene baked its only split as if it were train, and
+    `--undistort` on a Blender scene did nothing, both with exit 0."""
+    from priorbake.scene import load_scene
+    from tests.support.scenes import write_blender_scene, write_colmap_scene
+
+    colmap = tmp_path / "colmap"
+    write_colmap_scene(colmap, n_views=2, size=(32, 24))
+    blender = tmp_path / "lego"
+    write_blender_scene(blender, n_views=2, size=(32, 24))
+    assert len(load_scene(colmap, split="train").views) == 2  # its one split, by the default name
+    with pytest.raises(InputError) as caught:
+        load_scene(colmap, split="test")
+    assert (
+        str(caught.value)
+        == f"--split test: applies to Blender scenes, and {colmap} is colmap; drop it"
+    )
+    with pytest.raises(InputError) as caught:
+        load_scene(blender, undistort=True)
+    assert str(caught.value) == (
+        f"--undistort applies to COLMAP scenes, and {blender} is blender (its cameras have no "
+        "distortion); drop it"
+    )
