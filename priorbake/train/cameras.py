@@ -119,7 +119,8 @@ def pgsr_cameras(
     poses = np.asarray(cache.cam_from_world)
     records = []
     for i, name in enumerate(cache.names):
-        stored, image = tuple(int(v) for v in sizes[i]), tuple(int(v) for v in images[i])
+        stored = (int(sizes[i][0]), int(sizes[i][1]))
+        image = (int(images[i][0]), int(images[i][1]))
         K = Ks[i] if stored == image else scale_intrinsics(Ks[i], stored, image)
         records.append(pgsr_camera(K, poses[i], image, resolution_scale, name=name))
     return records
