@@ -172,8 +172,8 @@ class Cache:
         if scene_root is not None:
             try:
                 image_dir = Path(scene_root) / image_dir.relative_to(Path(scene["source"]))
-            except ValueError:
-                image_dir = Path(scene_root)
+            except ValueError:  # images kept outside the scene folder stay where they were
+                pass
         return image_dir / self.names[self.index(index)]
 
     def image_sizes(self, scene_root: str | Path | None = None) -> np.ndarray:

@@ -130,13 +130,7 @@ def _intrinsics_fields(K: np.ndarray, size) -> dict:
 
 
 def _image_path(ctx: ExportContext, name: str) -> Path:
-    scene = ctx.cache.scene
-    image_dir = Path(scene.get("image_dir") or scene["source"])
-    try:
-        image_dir = ctx.scene_root / image_dir.relative_to(Path(scene["source"]))
-    except ValueError:
-        pass
-    return image_dir / name
+    return ctx.cache.image_path(name, ctx.scene_root)
 
 
 def _blender_frames(ctx: ExportContext, done: list[int]):

@@ -88,13 +88,7 @@ def view_image(ctx: ExportContext, index: int, size: tuple[int, int]) -> np.ndar
     """The view's image as (H, W, 3) uint8 RGB at ``size``, or None when the file is gone."""
     from priorbake.scene.images import decode_image
 
-    scene = ctx.cache.scene
-    image_dir = Path(scene.get("image_dir") or scene["source"])
-    try:
-        image_dir = ctx.scene_root / image_dir.relative_to(Path(scene["source"]))
-    except ValueError:
-        pass
-    path = image_dir / ctx.names[index]
+    path = ctx.cache.image_path(index, ctx.scene_root)
     if not path.is_file():
         return None
     image = decode_image(path)
